@@ -1,0 +1,25 @@
+# Two set-up commands do everything on a fresh machine: `make table` / `make sweep` and `make test`.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: install test table clean
+
+# The venv is rebuilt when pyproject.toml changes (the stamp is older than it).
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+table: $(STAMP)
+	$(BIN)/ehss table --out results/table2.parquet
+
+clean:
+	rm -rf $(VENV) build *.egg-info

@@ -1,0 +1,182 @@
+"""The closed loop under ``lax.scan``: one pure function from inputs to metrics.
+
+``simulate(controller, gains, params, scenario, key, config, model)`` runs the
+digital loop of MODEL.md section 2 at ``config.rate`` with ``config.substeps``
+plant steps per sample, accumulating the metrics inside the scan. It jits, vmaps
+over any leading batch of its array inputs (gains, parameters, scenarios, keys,
+model) and differentiates with respect to the gains.
+
+Per sample k (t = k/rate):
+    1. draw noise from ``fold_in(key, k)``; measure (quantise, noise, velocity filter);
+    2. reference and its derivatives at t; controller step -> command u_k;
+    3. applied command u_k, or u_{k-1} with the one-sample delay; saturate;
+    4. accumulate metrics of e = x1d(t) - y(t) once t >= settle;
+    5. integrate the plant over the sample with the command held (ZOH).
+A run whose state becomes non-finite or leaves the stroke is frozen from then on and
+flagged; its metrics are NaN. The scan never stops, so batches stay rectangular.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import metrics as met
+from . import plant as plant_mod
+from . import sensors as sens
+from .controllers import CONTROLLERS
+from .params import Model, Params, Scenario, SimConfig, cast
+from .references import reference
+
+TWO_PI = 2.0 * jnp.pi
+
+TRAJ_FIELDS = ("t", "x1d", "y", "e", "u", "u_applied", "v", "P1", "P2", "z", "xv", "x2_meas")
+
+
+class Result(NamedTuple):
+    """Output of :func:`simulate`: metrics and, when recorded, a decimated trajectory.
+
+    ``trajectory`` is an array (n_points, len(TRAJ_FIELDS)) or None.
+    """
+
+    metrics: met.Metrics
+    trajectory: Any = None
+
+
+# aux layout: previous command, previous measured position, filtered velocity,
+# random load force, diverged flag, divergence time.
+_U_PREV, _YM_PREV, _VF, _DRAND, _DIV, _TDIV = range(6)
+
+
+def dtype_of(config: SimConfig):
+    if config.precision == "float64":
+        if not jax.config.read("jax_enable_x64"):
+            raise RuntimeError(
+                "precision float64 needs jax_enable_x64 set before any array is made: "
+                "call ehss_jax.enable_x64() at start-up (the CLI does this for --precision float64)"
+            )
+        return jnp.float64
+    if config.precision == "float32":
+        return jnp.float32
+    raise ValueError(f"precision must be 'float32' or 'float64', got {config.precision!r}")
+
+
+def simulate(controller: str, gains, params: Params, scenario: Scenario, key, config: SimConfig = SimConfig(),
+             model: Model | None = None) -> Result:
+    """Run one closed-loop experiment.
+
+    Args:
+        controller: "pid", "bsc" or "wfc" (static).
+        gains: the controller's gains pytree (PIDGains, BSCGains or WFCGains).
+        params: truth plant, friction, load and sensors.
+        scenario: reference and plant change.
+        key: a ``jax.random`` key; noise at sample k comes from ``fold_in(key, k)``.
+        config: static settings (horizon, rate, substeps, recording, precision).
+        model: the controller's nominal model; defaults to the ``paper`` set.
+
+    Returns:
+        :class:`Result` with :class:`metrics.Metrics` and the optional trajectory.
+    """
+    if controller not in CONTROLLERS:
+        raise ValueError(f"unknown controller {controller!r}; allowed: {', '.join(CONTROLLERS)}")
+    ctrl = CONTROLLERS[controller]
+    dtype = dtype_of(config)
+    model = Model() if model is None else model
+    gains, params, scenario, model = cast((gains, params, scenario, model), dtype)
+
+    n_steps = config.n_steps
+    T = 1.0 / config.rate
+    h = T / config.substeps
+    p = params.plant
+    m_true = p.m * scenario.mass_factor
+    s = params.sensors
+    a_rand = jnp.exp(-TWO_PI * params.load.rand_bw * T)
+    b_rand = jnp.sqrt(1.0 - a_rand * a_rand) * params.load.rand_std
+
+    x0 = plant_mod.initial_state(params, dtype)
+    cs0 = ctrl.init(gains, model, dtype)
+    aux0 = jnp.zeros(6, dtype=dtype).at[_YM_PREV].set(x0[0])
+    acc0 = met.init(dtype)
+
+    def body(carry, k):
+        x, cs, aux, acc = carry
+        diverged = aux[_DIV] > 0.5
+        t = k.astype(dtype) * T
+        noise = jax.random.normal(jax.random.fold_in(key, k), (4,), dtype)
+        meas, ym, vf = sens.measure(x, aux[_YM_PREV], aux[_VF], noise, s, T)
+        ref = reference(t, scenario)
+        cs_new, u = ctrl.step(cs, meas, ref, gains, model, T)
+        u_ok = jnp.isfinite(u)
+        u = jnp.where(u_ok, u, 0.0)
+        u_app = jnp.where(s.delay > 0.5, aux[_U_PREV], u)
+        us = jnp.clip(u_app, -p.umax, p.umax)
+        d_rand = a_rand * aux[_DRAND] + b_rand * noise[3]
+
+        e = ref[0] - x[0]
+        acc = met.update(acc, e, u, p.umax, (t >= scenario.settle) & ~diverged)
+
+        def sub(j, xs):
+            return plant_mod.substep(xs, us, t + j.astype(dtype) * h, h, d_rand, params, m_true)
+
+        x_new = jax.lax.fori_loop(0, config.substeps, sub, x, unroll=True)
+        bad = (~jnp.all(jnp.isfinite(x_new))) | (jnp.abs(x_new[0]) > p.stroke) | (~u_ok)
+        bad = bad | (~jnp.all(jnp.isfinite(cs_new)))
+        newly = bad & ~diverged
+        div = diverged | bad
+        x_next = jnp.where(div, x, x_new)
+        cs_next = jnp.where(div, cs, cs_new)
+        aux_next = jnp.stack([
+            u, ym, vf, d_rand, div.astype(dtype), jnp.where(newly, t + T, aux[_TDIV]),
+        ])
+        rec = None
+        if config.record_every:
+            rec = jnp.stack([t, ref[0], x[0], e, u, us, x[1], x[2], x[3], x[4], x[5], meas[1]])
+        return (x_next, cs_next, aux_next, acc), rec
+
+    carry0 = (x0, cs0, aux0, acc0)
+    steps = jnp.arange(n_steps, dtype=jnp.int32)
+    R = config.record_every
+    if R:
+        if n_steps % R:
+            raise ValueError(f"record_every = {R} must divide the number of samples {n_steps}")
+
+        def block(carry, ks):
+            carry, recs = jax.lax.scan(body, carry, ks)
+            return carry, recs[0]
+
+        carry, traj = jax.lax.scan(block, carry0, steps.reshape(n_steps // R, R))
+    else:
+        carry, traj = jax.lax.scan(body, carry0, steps)
+    _, _, aux, acc = carry
+    return Result(met.finalize(acc, aux[_DIV] > 0.5, aux[_TDIV]), traj)
+
+
+@functools.partial(jax.jit, static_argnames=("controller", "config"))
+def simulate_jit(controller, gains, params, scenario, key, config=SimConfig(), model=None):
+    """:func:`simulate` under ``jax.jit`` (controller and config static)."""
+    return simulate(controller, gains, params, scenario, key, config, model)
+
+
+@functools.partial(jax.jit, static_argnames=("controller", "config"))
+def simulate_batch(controller, gains, params, scenario, keys, config=SimConfig(), model=None):
+    """:func:`simulate` vmapped over a leading batch axis of every array leaf.
+
+    All leaves must share the batch size (use :func:`broadcast_batch`).
+    """
+    model = Model() if model is None else model
+    fn = functools.partial(simulate, controller, config=config)
+    return jax.vmap(lambda g, pr, sc, k, md: fn(g, pr, sc, k, model=md))(gains, params, scenario, keys, model)
+
+
+def broadcast_batch(tree, n: int, dtype=None):
+    """Give every leaf of ``tree`` a leading axis of size n (scalars are repeated)."""
+    def bc(x):
+        x = jnp.asarray(x, dtype=dtype)
+        if x.ndim and x.shape[0] == n:
+            return x
+        return jnp.broadcast_to(x, (n,) + x.shape)
+
+    return jax.tree_util.tree_map(bc, tree)
