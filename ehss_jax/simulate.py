@@ -105,7 +105,8 @@ def simulate(controller: str, gains, params: Params, scenario: Scenario, key, co
         x, cs, aux, acc = carry
         diverged = aux[_DIV] > 0.5
         t = k.astype(dtype) * T
-        noise = jax.random.normal(jax.random.fold_in(key, k), (4,), dtype)
+        # Drawn in float32 whatever the precision, so float32 and float64 runs see the same noise.
+        noise = jax.random.normal(jax.random.fold_in(key, k), (4,), jnp.float32).astype(dtype)
         meas, ym, vf = sens.measure(x, aux[_YM_PREV], aux[_VF], noise, s, T)
         ref = reference(t, scenario)
         cs_new, u = ctrl.step(cs, meas, ref, gains, model, T)
@@ -121,7 +122,9 @@ def simulate(controller: str, gains, params: Params, scenario: Scenario, key, co
         def sub(j, xs):
             return plant_mod.substep(xs, us, t + j.astype(dtype) * h, h, d_rand, params, m_true)
 
-        x_new = jax.lax.fori_loop(0, config.substeps, sub, x, unroll=True)
+        # Kept rolled: unrolling the substeps compiled 6x slower (30 s vs 5 s for a
+        # gradient) for no measurable run-time gain on the CPU.
+        x_new = jax.lax.fori_loop(0, config.substeps, sub, x)
         bad = (~jnp.all(jnp.isfinite(x_new))) | (jnp.abs(x_new[0]) > p.stroke) | (~u_ok)
         bad = bad | (~jnp.all(jnp.isfinite(cs_new)))
         newly = bad & ~diverged
@@ -162,13 +165,20 @@ def simulate_jit(controller, gains, params, scenario, key, config=SimConfig(), m
 
 @functools.partial(jax.jit, static_argnames=("controller", "config"))
 def simulate_batch(controller, gains, params, scenario, keys, config=SimConfig(), model=None):
-    """:func:`simulate` vmapped over a leading batch axis of every array leaf.
+    """:func:`simulate` vmapped over a leading batch axis.
 
-    All leaves must share the batch size (use :func:`broadcast_batch`).
+    Every leaf with a leading axis is mapped over it; scalar leaves are shared by the
+    whole batch (so a nominal ``model`` or fixed gains need not be broadcast).
+    ``keys`` must be batched.
     """
     model = Model() if model is None else model
-    fn = functools.partial(simulate, controller, config=config)
-    return jax.vmap(lambda g, pr, sc, k, md: fn(g, pr, sc, k, model=md))(gains, params, scenario, keys, model)
+    args = (gains, params, scenario, keys, model)
+    axes = jax.tree_util.tree_map(lambda x: 0 if jnp.ndim(x) > 0 else None, args)
+
+    def one(g, pr, sc, k, md):
+        return simulate(controller, g, pr, sc, k, config, md)
+
+    return jax.vmap(one, in_axes=axes)(*args)
 
 
 def broadcast_batch(tree, n: int, dtype=None):

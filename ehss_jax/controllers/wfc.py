@@ -10,7 +10,8 @@ smooth ``sqrt(x2^2 + eps^2)``. Signs follow MODEL.md so that the Lyapunov cross
 terms cancel. ``dalpha2c`` is the forward-mode derivative (``jax.jvp``) of alpha2
 along ``(x2, dx2^, dth^, dz1^, dz2^, e1)`` and the reference derivatives; no
 partial derivative is written by hand. Projection in discrete time: Euler update,
-then clip to the bounds.
+then clip to the bounds,
+with dalpha2c fed the projected (actual) rates.
 """
 
 from __future__ import annotations
@@ -70,6 +71,17 @@ def alpha2(x1, x2, th, z1, z2, ie1, r0, r1, r2, gains: WFCGains, model: Model):
 
 
 def step(state, meas, ref, gains: WFCGains, model: Model, dt):
+    terms = step_terms(state, meas, ref, gains, model, dt)
+    return terms["state"], terms["u"]
+
+
+def step_terms(state, meas, ref, gains: WFCGains, model: Model, dt):
+    """One controller step, returning its intermediate terms (for tests and diagnostics).
+
+    Returns:
+        dict with ``state`` (next), ``u``, ``alpha2``, ``dalpha2c``, ``e2``, ``e3``,
+        ``dx2_hat`` and ``rates`` (projected d/dt of theta^, z1^, z2^).
+    """
     x1, x2, P1, P2 = meas[0], meas[1], meas[2], meas[3]
     th, z1, z2, ie1 = state[:4], state[4], state[5], state[6]
     m = model.plant.m
@@ -95,14 +107,18 @@ def step(state, meas, ref, gains: WFCGains, model: Model, dt):
     dth = G * (phi2 * e2 + phi3 * e3)
     dx2_hat = (x3 - th[0] * z1 + th[1] * h * z2 - th[2] * x2 - th[3]) / m
 
-    _, da2c = jax.jvp(a2_fn, primals, (x2, dx2_hat, dth, dz1, dz2, e1, ref[1], ref[2], ref[3]))
-    numerator = dm.f3(x1, x2, P1, P2, model) + da2c - (gains.k3s1 + gains.k3s2) * e3
-    u = dm.invert(numerator, x1, P1, P2, model)
-
+    # Discrete projection: Euler step, then clip. dalpha2c must see the rates the
+    # estimates actually move at; the unprojected rate at a bound would inject a
+    # derivative of a motion that never happens.
     lo, hi = theta_bounds(gains, model)
     zm = z_max(model)
     th_new = jnp.clip(th + dt * dth, lo, hi)
     z1_new = jnp.clip(z1 + dt * dz1, -zm, zm)
     z2_new = jnp.clip(z2 + dt * dz2, -zm, zm)
+    rates = ((th_new - th) / dt, (z1_new - z1) / dt, (z2_new - z2) / dt)
+
+    _, da2c = jax.jvp(a2_fn, primals, (x2, dx2_hat) + rates + (e1, ref[1], ref[2], ref[3]))
+    numerator = dm.f3(x1, x2, P1, P2, model) + da2c - (gains.k3s1 + gains.k3s2) * e3
+    u = dm.invert(numerator, x1, P1, P2, model)
     new_state = jnp.concatenate([th_new, jnp.stack([z1_new, z2_new, ie1 + dt * e1])])
-    return new_state, u
+    return dict(state=new_state, u=u, alpha2=a2, dalpha2c=da2c, e2=e2, e3=e3, dx2_hat=dx2_hat, rates=rates)

@@ -1,0 +1,205 @@
+"""The ``ehss`` command: a thin shell over the Python API.
+
+Bad input exits with status 2 and a message naming the field and the allowed
+values, before any simulation runs and before anything is written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+
+from .controllers import NAMES
+from .params import SENSOR_PRESETS, ParamError
+from .scenarios import SCENARIOS
+
+EXIT_USAGE = 2
+
+
+class UsageError(Exception):
+    pass
+
+
+def _positive_float(name):
+    def parse(text):
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} = '{text}' is not a number") from None
+        if not (math.isfinite(v) and v > 0):
+            raise argparse.ArgumentTypeError(f"{name} = {text} is out of range: allowed (0, inf)")
+        return v
+
+    return parse
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--sensors", choices=sorted(SENSOR_PRESETS), default="bench", help="sensor preset (default bench)")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="GROUP.FIELD=VALUE",
+                   help="override a parameter, e.g. plant.m=80, friction.sigma0=1e6, pid.kp=400 (repeatable)")
+    p.add_argument("--gains", metavar="FILE.json", help="gains file (default: the shipped default gains)")
+    p.add_argument("--duration", type=_positive_float("--duration"), default=8.0, help="simulated time [s] (default 8)")
+    p.add_argument("--rate", type=_positive_float("--rate"), default=1000.0, help="control sample rate [Hz]")
+    p.add_argument("--substeps", type=int, default=10, help="plant substeps per sample (default 10)")
+    p.add_argument("--precision", choices=("float32", "float64"), default="float64")
+    p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="ehss", description="Electro-hydraulic servo position control in JAX.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("simulate", help="one closed-loop run; prints its metrics as one JSON line")
+    p.add_argument("--controller", choices=NAMES, required=True)
+    p.add_argument("--scenario", choices=list(SCENARIOS), default="s30_025")
+    p.add_argument("--trajectory", metavar="FILE.parquet", help="also write the trajectory to this Parquet file")
+    p.add_argument("--record-every", type=int, default=1, help="trajectory decimation in samples (default 1)")
+    _add_common(p)
+
+    p = sub.add_parser("table", help="the paper's Table 2 in simulation, beside the paper's numbers")
+    p.add_argument("--out", metavar="FILE.parquet", help="write the table as Parquet")
+    _add_common(p)
+
+    p = sub.add_parser("search-gains", help="rerun the seeded search that produced the default gains")
+    p.add_argument("--n", type=int, default=256, help="candidates per round per controller (default 256)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--precision", choices=("float32", "float64"), default="float64")
+    p.add_argument("--out", metavar="FILE.json", required=True, help="where to write the gains file")
+    return parser
+
+
+def _setup_from(args, scenario: str | None = None):
+    """Nominal set, then the gains file, sensor preset and scenario, then ``--set`` overrides."""
+    from .gains import apply_gains, default_gains, read_gains_file
+    from .params import apply_overrides, paper
+
+    setup = paper(default_gains=False)
+    setup = apply_gains(setup, read_gains_file(args.gains) if args.gains else default_gains())
+    setup = setup._replace(sensors=SENSOR_PRESETS[args.sensors])
+    if scenario is None:
+        fixed = [s for s in args.sets if s.strip().startswith("scenario.")]
+        if fixed:
+            raise UsageError(f"--set {fixed[0]}: the table runs the paper's five scenarios as defined; "
+                             "scenario fields cannot be overridden here (use 'ehss simulate')")
+    else:
+        setup = setup._replace(scenario=SCENARIOS[scenario])
+    return apply_overrides(setup, args.sets)
+
+
+def _config_from(args, record_every=0):
+    from .params import SimConfig
+
+    if args.substeps < 1 or args.substeps > 1000:
+        raise UsageError(f"--substeps = {args.substeps} is out of range: allowed [1, 1000]")
+    config = SimConfig(duration=args.duration, rate=args.rate, substeps=args.substeps, precision=args.precision,
+                       record_every=record_every)
+    if config.n_steps < 1:
+        raise UsageError("--duration * --rate gives no sample: increase --duration or --rate")
+    if record_every and (record_every < 1 or config.n_steps % record_every):
+        raise UsageError(f"--record-every = {record_every} must be >= 1 and divide the {config.n_steps} samples")
+    return config
+
+
+def _json_value(v):
+    v = v.item() if hasattr(v, "item") else v
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def cmd_simulate(args) -> int:
+    import jax
+    import numpy as np
+
+    from .simulate import TRAJ_FIELDS, simulate_jit
+
+    setup = _setup_from(args, args.scenario)
+    config = _config_from(args, record_every=args.record_every if args.trajectory else 0)
+    if args.trajectory and not args.trajectory.endswith(".parquet"):
+        raise UsageError(f"--trajectory = '{args.trajectory}' must name a .parquet file")
+    t0 = time.perf_counter()
+    res = simulate_jit(args.controller, setup.gains(args.controller), setup.params, setup.scenario,
+                       jax.random.key(args.seed),
+                       config, setup.model)
+    res = jax.block_until_ready(res)
+    wall = time.perf_counter() - t0
+    out = {"controller": args.controller, "scenario": args.scenario, "sensors": args.sensors,
+           "precision": args.precision, "duration_s": args.duration}
+    out.update({k: _json_value(v) for k, v in res.metrics._asdict().items()})
+    out["diverged"] = bool(out["diverged"])
+    out["wall_s"] = round(wall, 3)
+    if args.trajectory:
+        import pandas as pd
+
+        from .table import write_parquet
+
+        traj = pd.DataFrame(np.asarray(res.trajectory), columns=list(TRAJ_FIELDS))
+        write_parquet(traj, args.trajectory, {"kind": "trajectory", **out, "sets": args.sets})
+        out["trajectory"] = args.trajectory
+    print(json.dumps(out))
+    return 0
+
+
+def cmd_table(args) -> int:
+    import jax
+
+    from . import __version__
+    from .table import format_table, ordering, run_table, write_parquet
+
+    setup = _setup_from(args)
+    config = _config_from(args)
+    if args.out and not args.out.endswith(".parquet"):
+        raise UsageError(f"--out = '{args.out}' must name a .parquet file")
+    t0 = time.perf_counter()
+    df, timing = run_table(setup, config, args.seed)
+    wall = time.perf_counter() - t0
+    print(f"Table 2 in simulation ({args.sensors} sensors, {args.precision}, {args.duration:g} s, "
+          f"metrics after {float(setup.scenario.settle):g} s, seed {args.seed})")
+    print(format_table(df))
+    print(f"compile {timing['compile_s']:.1f} s, run {timing['run_s']:.2f} s, total {wall:.1f} s "
+          f"(15 closed loops x {config.n_steps} samples x {config.substeps} substeps)")
+    if args.out:
+        meta = {"kind": "table2", "sensors": args.sensors, "precision": args.precision, "seed": args.seed,
+                "duration_s": args.duration, "sets": args.sets, "gains": args.gains or "default",
+                "ordering": ordering(df), "ehss_jax": __version__, "jax": jax.__version__, **timing}
+        write_parquet(df, args.out, meta)
+        print(f"wrote {args.out}")
+    return 0
+
+
+def cmd_search_gains(args) -> int:
+    from .gain_search import search_all
+    from .gains import write_gains_file
+    from .params import SimConfig
+
+    if args.n < 2:
+        raise UsageError(f"--n = {args.n} is out of range: allowed [2, inf)")
+    setup, meta = search_all(n=args.n, seed=args.seed, config=SimConfig(precision=args.precision),
+                             log=lambda s: print(s, file=sys.stderr))
+    write_gains_file(args.out, setup, NAMES, meta)
+    print(json.dumps(meta["results"]))
+    return 0
+
+
+COMMANDS = {"simulate": cmd_simulate, "table": cmd_table, "search-gains": cmd_search_gains}
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)  # argparse itself exits 2 on unknown choices
+    if getattr(args, "precision", "float64") == "float64":
+        from . import enable_x64
+
+        enable_x64()
+    try:
+        return COMMANDS[args.command](args)
+    except (ParamError, UsageError) as exc:
+        print(f"ehss {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":
+    sys.exit(main())
