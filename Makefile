@@ -1,10 +1,10 @@
-# Two set-up commands do everything on a fresh machine: `make table` / `make sweep` and `make test`.
+# Two set-up commands do everything on a fresh machine: `make sweep` and `make test`.
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test table clean
+.PHONY: install test table sweep clean
 
 # The venv is rebuilt when pyproject.toml changes (the stamp is older than it).
 $(STAMP): pyproject.toml
@@ -17,6 +17,10 @@ install: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+# The default sweep: sweeps/monte_carlo.toml into results/monte_carlo/ (resumes if interrupted).
+sweep: $(STAMP)
+	$(BIN)/ehss sweep sweeps/monte_carlo.toml
 
 table: $(STAMP)
 	$(BIN)/ehss table --out results/table2.parquet

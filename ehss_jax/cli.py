@@ -15,8 +15,10 @@ import time
 from .controllers import NAMES
 from .params import SENSOR_PRESETS, ParamError
 from .scenarios import SCENARIOS
+from .spec import SpecError
 
 EXIT_USAGE = 2
+DEFAULT_SPEC = "sweeps/monte_carlo.toml"
 
 
 class UsageError(Exception):
@@ -62,6 +64,18 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("table", help="the paper's Table 2 in simulation, beside the paper's numbers")
     p.add_argument("--out", metavar="FILE.parquet", help="write the table as Parquet")
     _add_common(p)
+
+    p = sub.add_parser("sweep", help="run (or resume) a sweep spec into a Parquet dataset")
+    p.add_argument("spec", nargs="?", default=DEFAULT_SPEC, metavar="SPEC.toml",
+                   help=f"sweep specification (default {DEFAULT_SPEC})")
+    p.add_argument("--out", metavar="DIR", help="dataset directory (default results/<name>/)")
+    p.add_argument("--overwrite", action="store_true", help="replace a different dataset in the output directory")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--chunk-size", type=int, help="rows per compiled batch (overrides the spec)")
+    p.add_argument("--precision", choices=("float32", "float64"), help="overrides the spec")
+    p.add_argument("--coordinator", metavar="HOST:PORT", help="jax.distributed coordinator (multi-host)")
+    p.add_argument("--num-processes", type=int, default=1, help="processes in a multi-host run (default 1)")
+    p.add_argument("--process-id", type=int, default=0, help="this process's index in [0, num-processes)")
 
     p = sub.add_parser("search-gains", help="rerun the seeded search that produced the default gains")
     p.add_argument("--n", type=int, default=256, help="candidates per round per controller (default 256)")
@@ -184,19 +198,81 @@ def cmd_search_gains(args) -> int:
     return 0
 
 
-COMMANDS = {"simulate": cmd_simulate, "table": cmd_table, "search-gains": cmd_search_gains}
+def cmd_sweep(args) -> int:
+    from pathlib import Path
+
+    from .spec import load_spec
+
+    if args.num_processes < 1:
+        raise UsageError(f"--num-processes = {args.num_processes} is out of range: allowed [1, inf)")
+    if not 0 <= args.process_id < args.num_processes:
+        raise UsageError(f"--process-id = {args.process_id} is out of range: allowed [0, {args.num_processes - 1}]")
+    if args.num_processes > 1 and not args.coordinator:
+        raise UsageError("--coordinator HOST:PORT is required with --num-processes > 1")
+    if args.num_processes > 1 and args.overwrite:
+        raise UsageError("--overwrite is not supported with several processes: clear the directory first")
+    spec = load_spec(args.spec, overrides={"chunk_size": args.chunk_size, "precision": args.precision,
+                                           "out": args.out})
+    if spec.precision == "float64":
+        from . import enable_x64
+
+        enable_x64()
+    import jax
+
+    if args.coordinator:
+        jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
+                                   process_id=args.process_id, local_device_ids=None)
+    n_dev = len(jax.local_devices())
+    from . import store
+    from .sweep import check_fit, default_out_dir, run_sweep, summarize
+
+    try:
+        check_fit(spec, n_dev)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+
+    out_dir = Path(args.out) if args.out else default_out_dir(spec)
+    say = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr))
+    say(f"sweep '{spec.name}': {spec.n_rows} variations = {len(spec.controllers)} controllers x "
+        f"{len(spec.scenarios)} scenarios x {spec.n_plants} plants, {spec.precision}, chunks of {spec.chunk_size}, "
+        f"{n_dev} device(s), process {args.process_id + 1}/{args.num_processes} -> {out_dir}")
+    try:
+        info = run_sweep(spec, out_dir, overwrite=args.overwrite, quiet=args.quiet, process_id=args.process_id,
+                         num_processes=args.num_processes)
+    except store.DatasetMismatch as exc:
+        raise UsageError(str(exc)) from None
+    if info["interrupted"]:
+        print(f"interrupted after {info['rows_simulated']} new variations; rerun the same command to resume "
+              f"({out_dir})", file=sys.stderr)
+        return 130
+    rate = info["variations_per_s"]
+    print(f"{info['rows_simulated']} variations simulated ({info['rows_skipped']} already present) in "
+          f"{info['wall_s']:.1f} s: {rate:.4g} variations/s, {info['substeps_per_s']:.3g} plant substeps/s")
+    if info["complete"]:
+        print(f"summary (RMSE spec {spec.rmse_spec_mm:g} mm):")
+        print(f"  {'controller':<10}{'runs':>8}{'median RMSE':>14}{'p95 RMSE':>12}{'under spec':>12}{'diverged':>10}")
+        for r in summarize(out_dir, spec.rmse_spec_mm):
+            print(f"  {r['controller']:<10}{r['runs']:>8}{r['median_rmse_mm']:>11.4g} mm{r['p95_rmse_mm']:>9.4g} mm"
+                  f"{100 * r['share_under_spec']:>11.1f}%{r['diverged']:>10}")
+    else:
+        print("this process's chunks are done; the dataset is complete when every process has finished")
+    print(f"dataset: {out_dir}")
+    return 0
+
+
+COMMANDS = {"simulate": cmd_simulate, "table": cmd_table, "sweep": cmd_sweep, "search-gains": cmd_search_gains}
 
 
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)  # argparse itself exits 2 on unknown choices
-    if getattr(args, "precision", "float64") == "float64":
+    if args.command != "sweep" and args.precision == "float64":  # a sweep decides once its spec is read
         from . import enable_x64
 
         enable_x64()
     try:
         return COMMANDS[args.command](args)
-    except (ParamError, UsageError) as exc:
+    except (ParamError, UsageError, SpecError) as exc:
         print(f"ehss {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
 

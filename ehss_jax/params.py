@@ -385,18 +385,20 @@ def _range_text(s: FieldSpec) -> str:
     return f"{'(' if s.lo_open else '['}{lo}, {hi}{')' if s.hi_open or s.hi == INF else ']'}"
 
 
-def check_value(path: str, value: float) -> None:
-    """Raise :class:`ParamError` if ``value`` is outside the allowed range of ``path``."""
+def check_value(path: str, value) -> None:
+    """Raise :class:`ParamError` if ``value`` (a number or an array) is outside the allowed range of ``path``."""
     group, _, name = path.rpartition(".")
     spec = FIELDS.get(group, {}).get(name)
     if spec is None:
         raise ParamError(f"unknown field '{path}'")
-    v = float(value)
-    ok = math.isfinite(v)  # infinities and NaN are never physical here
-    ok = ok and (v > spec.lo if spec.lo_open else v >= spec.lo)
-    ok = ok and (v < spec.hi if spec.hi_open else v <= spec.hi)
-    if not ok:
-        raise ParamError(f"{path} = {value!r} is out of range: allowed {_range_text(spec)} {spec.unit}")
+    v = np.asarray(value, dtype=float)
+    ok = np.isfinite(v)  # infinities and NaN are never physical here
+    ok &= (v > spec.lo) if spec.lo_open else (v >= spec.lo)
+    ok &= (v < spec.hi) if spec.hi_open else (v <= spec.hi)
+    if not np.all(ok):
+        bad = v[~ok].flat[0] if v.ndim else value
+        shown = bad.item() if hasattr(bad, "item") else bad
+        raise ParamError(f"{path} = {shown!r} is out of range: allowed {_range_text(spec)} {spec.unit}")
 
 
 def check_setup(setup: Setup) -> None:
@@ -406,9 +408,7 @@ def check_setup(setup: Setup) -> None:
         ParamError: naming the first offending field and its allowed range.
     """
     for path, value in flatten(setup).items():
-        arr = np.asarray(value, dtype=float)
-        for v in np.ravel(arr):
-            check_value(path, v)
+        check_value(path, value)
     for prefix, fr, pl in (("", setup.friction, setup.plant), ("model.", setup.model.friction, setup.model.plant)):
         if np.any(np.asarray(fr.Fs) < np.asarray(fr.Fc)):
             raise ParamError(

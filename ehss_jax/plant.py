@@ -38,8 +38,9 @@ def safe_sqrt(x):
 
 def valve_roots(P1, P2, sign_pos, p: PlantParams):
     """(R1, R2) orifice pressure roots [sqrt(Pa)] for spool sign (True: xv >= 0)."""
-    R1 = jnp.where(sign_pos, safe_sqrt(p.Ps - P1), safe_sqrt(P1 - p.Pr))
-    R2 = jnp.where(sign_pos, safe_sqrt(P2 - p.Pr), safe_sqrt(p.Ps - P2))
+    # select the argument, then take one root: half the square roots of selecting roots
+    R1 = safe_sqrt(jnp.where(sign_pos, p.Ps - P1, P1 - p.Pr))
+    R2 = safe_sqrt(jnp.where(sign_pos, P2 - p.Pr, p.Ps - P2))
     return R1, R2
 
 

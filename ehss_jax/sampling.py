@@ -1,0 +1,93 @@
+"""Grids and sampling designs for sweeps.
+
+A sweep's varied parameters are either grid axes (explicit ``values``, ``linspace`` or
+``logspace``), combined as a full cross product, or distributions, sampled jointly with one
+design: plain pseudo-random, Latin hypercube or scrambled Sobol from
+``scipy.stats.qmc``. A design yields points in the unit cube; each coordinate is mapped
+through its distribution's inverse CDF, so every design works with every distribution.
+Everything here runs once on the host, independent of how the sweep is later chunked.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from typing import NamedTuple
+
+import numpy as np
+from scipy import stats
+from scipy.stats import qmc
+
+DESIGNS = ("random", "lhs", "sobol")
+DISTRIBUTIONS = ("uniform", "loguniform", "normal", "truncnormal", "lognormal")
+
+# required and optional arguments of each distribution
+DIST_ARGS = {
+    "uniform": ("low", "high"),
+    "loguniform": ("low", "high"),
+    "normal": ("mean", "std"),
+    "truncnormal": ("mean", "std", "low", "high"),
+    "lognormal": ("median", "sigma"),
+}
+
+
+class Distribution(NamedTuple):
+    kind: str
+    args: dict
+
+    def ppf(self, u: np.ndarray) -> np.ndarray:
+        """Inverse CDF at u in [0, 1)."""
+        a = self.args
+        # keep u strictly inside (0, 1): inverse CDFs of unbounded laws are infinite at the ends
+        u = np.clip(u, 1e-12, 1.0 - 1e-12)
+        if self.kind == "uniform":
+            return a["low"] + u * (a["high"] - a["low"])
+        if self.kind == "loguniform":
+            lo, hi = math.log(a["low"]), math.log(a["high"])
+            return np.exp(lo + u * (hi - lo))
+        if self.kind == "normal":
+            return stats.norm.ppf(u, loc=a["mean"], scale=a["std"])
+        if self.kind == "truncnormal":
+            lo = (a["low"] - a["mean"]) / a["std"]
+            hi = (a["high"] - a["mean"]) / a["std"]
+            return stats.truncnorm.ppf(u, lo, hi, loc=a["mean"], scale=a["std"])
+        if self.kind == "lognormal":
+            return stats.lognorm.ppf(u, s=a["sigma"], scale=a["median"])
+        raise ValueError(self.kind)
+
+    def support(self) -> tuple[float, float]:
+        """(lowest, highest) value the distribution can produce."""
+        a = self.args
+        if self.kind in ("uniform", "loguniform", "truncnormal"):
+            return a["low"], a["high"]
+        if self.kind == "lognormal":
+            return 0.0, math.inf
+        return -math.inf, math.inf
+
+
+def unit_design(design: str, n: int, d: int, seed: int) -> np.ndarray:
+    """n points in [0, 1)^d from a seeded design (d = 0 gives an (n, 0) array)."""
+    if d == 0:
+        return np.zeros((n, 0))
+    if design == "random":
+        return np.random.default_rng(seed).random((n, d))
+    if design == "lhs":
+        return qmc.LatinHypercube(d, seed=seed).random(n)
+    if design == "sobol":
+        with warnings.catch_warnings():
+            # balance is best for powers of two, but any n is a valid Sobol' prefix
+            warnings.simplefilter("ignore", UserWarning)
+            return qmc.Sobol(d, scramble=True, seed=seed).random(n)
+    raise ValueError(design)
+
+
+def grid_values(kind: str, arg) -> np.ndarray:
+    """Axis values of a grid: ``values`` (a list), ``linspace``/``logspace`` ([start, stop, num])."""
+    if kind == "values":
+        return np.asarray(arg, dtype=float)
+    start, stop, num = arg
+    if kind == "linspace":
+        return np.linspace(start, stop, int(num))
+    if kind == "logspace":  # start and stop are the values themselves, not exponents
+        return np.geomspace(start, stop, int(num))
+    raise ValueError(kind)

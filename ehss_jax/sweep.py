@@ -1,0 +1,272 @@
+"""Chunked, sharded, resumable execution of a sweep spec into a Parquet dataset.
+
+Execution model:
+
+* The variation table (:mod:`ehss_jax.spec`) is cut into chunks of ``chunk_size`` rows,
+  each chunk within one controller (the controller is static in the compiled
+  program). The last chunk of each controller is padded to the full size by repeating
+  its last row, so one program per (controller, precision, chunk shape) is compiled
+  once and reused; padding rows are dropped before writing.
+* A chunk is cut into fixed-shape blocks placed round-robin on all local devices
+  (``jax.sharding.SingleDeviceSharding``) and run by one compiled block program;
+  asynchronous dispatch keeps every device busy. Rows are independent, so nothing
+  crosses devices (see :func:`_block_program` for why blocks are placed rather than
+  one program partitioned).
+* With several processes (``jax.distributed``), process ``i`` owns the chunks whose
+  index is ``i`` modulo the process count and writes their part files; the union of
+  every process's parts is the single-process dataset.
+* Each row's noise key is ``fold_in(fold_in(key(seed), sample_id), scenario_index)``:
+  it depends on the row's identity only, never on its chunk, device or process, and
+  the controllers see the same noise on the same plant and scenario.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import jax
+import numpy as np
+import pyarrow as pa
+
+from . import __version__, store
+from .metrics import Metrics
+from .simulate import simulate
+from .spec import SCHEMA_VERSION, Spec, column_names, plant_samples, rows, setup_from_columns
+
+METRIC_COLUMNS = tuple(Metrics._fields)
+ID_COLUMNS = ("variation_id", "sample_id", "scenario_index", "controller", "scenario", "map")
+
+
+@dataclass
+class Chunk:
+    index: int
+    controller: str
+    start: int  # global row range [start, stop)
+    stop: int
+
+
+def plan_chunks(spec: Spec, chunk_size: int) -> list[Chunk]:
+    """Chunks in global order; none spans two controllers."""
+    out, per = [], spec.rows_per_controller
+    for ci, ctrl in enumerate(spec.controllers):
+        for s in range(0, per, chunk_size):
+            out.append(Chunk(len(out), ctrl, ci * per + s, ci * per + min(per, s + chunk_size)))
+    return out
+
+
+def default_out_dir(spec: Spec) -> Path:
+    return Path(spec.out) if spec.out else Path("results") / spec.name
+
+
+def identity(spec: Spec, chunk_size: int) -> dict:
+    return {
+        "schema_version": SCHEMA_VERSION, "name": spec.name, "spec_hash": spec.hash, "chunk_size": chunk_size,
+        "n_rows": spec.n_rows, "n_chunks": len(plan_chunks(spec, chunk_size)), "spec": spec.text,
+        "grid_blocks": [{"map": name, "axes": [{"param": p, "kind": k, "n": len(v), "min": float(v.min()),
+                                                "max": float(v.max())} for p, k, v in g]} for name, g in spec.blocks],
+        "distributions": [{"param": p, "dist": d.kind, **d.args} for p, d in spec.dists],
+        "design": spec.design, "n_samples": spec.n_samples, "controllers": spec.controllers,
+        "scenarios": [sid for sid, _ in spec.scenarios], "rmse_spec_mm": spec.rmse_spec_mm,
+    }
+
+
+@functools.partial(jax.jit, static_argnames=("controller", "config"))
+def _block_program(controller, config, batch, sample_ids, scen_ids, seed):
+    """Metrics of one block of rows; ``batch = (gains, params, scenario, model)``, one leading row axis.
+
+    Every row of a sweep is computed by this one program on one fixed block shape, on
+    whichever local device its block was placed. XLA's CPU code rounds differently for
+    different vector shapes, for different loop positions of the same shape, and for a
+    program partitioned over several devices by SPMD (all seen here: float32 RMSEs
+    differing by 1e-5 to 2e-3, amplified by the position quantiser). Placing whole
+    blocks on devices, rather than partitioning one program across them, keeps rows
+    bit-identical whatever the chunk size, device count or process count.
+    """
+
+    def one(b, sid, cid):
+        gains, params, scenario, model = b
+        key = jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), sid), cid)
+        return simulate(controller, gains, params, scenario, key, config, model).metrics
+
+    return jax.vmap(one)(batch, sample_ids, scen_ids)
+
+
+def check_fit(spec: Spec, n_devices: int) -> None:
+    """A chunk's host-side columns must fit comfortably in memory.
+
+    Raises:
+        ValueError: naming chunk_size, its estimated footprint and the memory available.
+    """
+    # parameter and metric columns, float64, about four live copies (columns, cast, blocks, table)
+    need = spec.chunk_size * (len(column_names(spec)) + len(METRIC_COLUMNS) + 8) * 8 * 4
+    try:
+        avail = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return
+    if need > avail // 2:
+        raise ValueError(f"chunk_size = {spec.chunk_size} does not fit in memory: a chunk needs about "
+                         f"{need / 2**30:.1f} GiB, {avail / 2**30:.1f} GiB are free; use a smaller chunk_size")
+    if spec.chunk_size < spec.block * n_devices:
+        print(f"note: chunk_size {spec.chunk_size} holds fewer blocks than the {n_devices} devices; some stay idle",
+              file=sys.stderr)
+
+
+def _pad(a: np.ndarray, n: int) -> np.ndarray:
+    return a if len(a) == n else np.concatenate([a, np.repeat(a[-1:], n - len(a), axis=0)])
+
+
+class _Interrupt:
+    """SIGINT sets a flag; the sweep finishes the chunk in flight and stops cleanly."""
+
+    def __init__(self):
+        self.hit = False
+        self._old = None
+
+    def __enter__(self):
+        def handler(signum, frame):
+            if self.hit:  # a second Ctrl-C: stop now
+                raise KeyboardInterrupt
+            self.hit = True
+            print("\ninterrupt: finishing the current chunk, then stopping (Ctrl-C again to abort)",
+                  file=sys.stderr)
+
+        try:
+            self._old = signal.signal(signal.SIGINT, handler)
+        except ValueError:  # not the main thread
+            self._old = None
+        return self
+
+    def __exit__(self, *exc):
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+
+
+def run_sweep(spec: Spec, out_dir: Path | None = None, overwrite: bool = False, quiet: bool = False,
+              process_id: int = 0, num_processes: int = 1, log=None) -> dict:
+    """Run (or resume) a sweep; returns a summary of this process's work.
+
+    Raises:
+        store.DatasetMismatch: the directory holds a different dataset (and not ``overwrite``).
+    """
+    log = log or (lambda s: print(s, file=sys.stderr))
+    out_dir = Path(out_dir) if out_dir else default_out_dir(spec)
+    chunk_size = spec.chunk_size
+    devices = jax.local_devices()
+    check_fit(spec, len(devices))
+    ident = identity(spec, chunk_size)
+    store.prepare(out_dir, ident, overwrite, clear=process_id == 0)
+    tag = f"p{process_id}."
+    store.remove_stale_temporaries(out_dir, tag)
+
+    chunks = plan_chunks(spec, chunk_size)
+    mine = [c for c in chunks if c.index % num_processes == process_id]
+    done = store.finished_chunks(out_dir)
+    todo = [c for c in mine if c.index not in done]
+    rows_mine = sum(c.stop - c.start for c in mine)
+    rows_done = rows_mine - sum(c.stop - c.start for c in todo)
+
+    config = spec.config()
+    dtype = np.float64 if spec.precision == "float64" else np.float32
+    placements = [jax.sharding.SingleDeviceSharding(d) for d in devices]
+    samples = plant_samples(spec)
+    meta_common = {
+        "schema_version": SCHEMA_VERSION, "name": spec.name, "spec_hash": spec.hash, "spec": spec.text,
+        "ehss_jax": __version__, "jax": jax.__version__, "precision": spec.precision, "seed": spec.seed,
+        "device_count": len(devices), "platform": devices[0].platform, "process_count": num_processes,
+        "chunk_size": chunk_size, "block": spec.block,
+    }
+    from tqdm import tqdm
+
+    bar = tqdm(total=rows_mine, initial=rows_done, unit="var", disable=quiet or not sys.stderr.isatty(),
+               dynamic_ncols=True, desc=spec.name, smoothing=0.1)
+    t0 = time.perf_counter()
+    compile_s, sim_rows, interrupted = {}, 0, False
+    with _Interrupt() as intr:
+        for c in todo:
+            cols = rows(spec, c.start, c.stop, samples)
+            n_real = c.stop - c.start
+            params = {k: _pad(v, chunk_size) for k, v in cols.items() if k not in ID_COLUMNS}
+            # the values the run actually uses (cast to the run's precision)
+            used = {k: v.astype(dtype) for k, v in params.items()}
+            setup = setup_from_columns(used, c.controller)
+            host = ((setup.gains(c.controller), setup.params, setup.scenario, setup.model),
+                    _pad(cols["sample_id"], chunk_size).astype(np.int32),
+                    _pad(cols["scenario_index"], chunk_size).astype(np.int32))
+            tc = time.perf_counter()
+            outs = []
+            # Blocks go round-robin to the local devices; dispatch is asynchronous, so the
+            # devices compute concurrently while this loop places the next blocks.
+            for j, b0 in enumerate(range(0, chunk_size, spec.block)):
+                part = jax.tree_util.tree_map(lambda x: x[b0:b0 + spec.block], host)
+                part = jax.device_put(part, placements[j % len(devices)])
+                outs.append(_block_program(c.controller, config, *part, spec.seed))
+            out = jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *outs)
+            metrics = {k: np.asarray(v)[:n_real] for k, v in out._asdict().items()}
+            if c.controller not in compile_s:
+                compile_s[c.controller] = time.perf_counter() - tc  # first chunk: compile + run
+            table = _arrow_table(cols, used, metrics, n_real, meta_common, c)
+            store.write_part(out_dir, c.index, table, tag)
+            sim_rows += n_real
+            bar.update(n_real)
+            if intr.hit:
+                interrupted = True
+                break
+    bar.close()
+    wall = time.perf_counter() - t0
+    manifest = store.write_manifest(out_dir, ident)
+    steps = spec.config().n_steps * spec.substeps
+    return {
+        "out_dir": str(out_dir), "rows": spec.n_rows, "rows_simulated": sim_rows, "rows_skipped": rows_done,
+        "chunks": len(chunks), "chunks_this_process": len(mine), "wall_s": wall,
+        "variations_per_s": sim_rows / wall if wall > 0 and sim_rows else float("nan"),
+        "substeps_per_s": sim_rows * steps / wall if wall > 0 and sim_rows else float("nan"),
+        "first_chunk_s": compile_s, "complete": manifest["complete"], "interrupted": interrupted,
+        "devices": len(devices),
+    }
+
+
+def _arrow_table(cols, used, metrics, n_real, meta_common, chunk: Chunk) -> pa.Table:
+    arrays = {
+        "variation_id": pa.array(cols["variation_id"], pa.int64()),
+        "sample_id": pa.array(cols["sample_id"], pa.int64()),
+        "scenario_index": pa.array(cols["scenario_index"], pa.int32()),
+        "controller": pa.array(cols["controller"].astype(str), pa.string()),
+        "scenario": pa.array(cols["scenario"].astype(str), pa.string()),
+    }
+    if "map" in cols:
+        arrays["map"] = pa.array(cols["map"].astype(str), pa.string())
+    for k, v in used.items():
+        arrays[k] = pa.array(v[:n_real].astype(np.float64), pa.float64())
+    for k in METRIC_COLUMNS:
+        v = metrics[k]
+        arrays[k] = pa.array(v.astype(bool), pa.bool_()) if k == "diverged" else \
+            pa.array(v.astype(np.float64), pa.float64())
+    table = pa.table(arrays)
+    meta = {**meta_common, "chunk": chunk.index, "controller": chunk.controller, "rows": [chunk.start, chunk.stop]}
+    return table.replace_schema_metadata({b"ehss": json.dumps(meta).encode()})
+
+
+def summarize(out_dir: Path, rmse_spec_mm: float) -> list[dict]:
+    """Per controller: runs, median and 95th percentile RMSE, share under the spec, diverged count."""
+    import pandas as pd
+
+    df = pd.read_parquet(out_dir, columns=["controller", "rmse_mm", "diverged"])
+    out = []
+    for ctrl, g in df.groupby("controller", sort=False):
+        ok = g.loc[~g["diverged"], "rmse_mm"]
+        out.append({
+            "controller": ctrl, "runs": len(g),
+            "median_rmse_mm": float(ok.median()) if len(ok) else math.nan,
+            "p95_rmse_mm": float(ok.quantile(0.95)) if len(ok) else math.nan,
+            "share_under_spec": float((ok < rmse_spec_mm).sum() / len(g)),
+            "diverged": int(g["diverged"].sum()),
+        })
+    return out

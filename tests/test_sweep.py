@@ -1,0 +1,269 @@
+"""Sweep execution: rows and schema, metadata, values against direct runs, determinism across chunk
+sizes, devices and processes, resume after SIGKILL, Ctrl-C, refusal of a different dataset."""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pandas as pd
+import pyarrow.dataset as ds
+import pyarrow.parquet as pq
+import pytest
+
+import ehss_jax as E
+from ehss_jax import cli
+from ehss_jax.spec import column_names, parse_spec
+from ehss_jax.sweep import METRIC_COLUMNS, run_sweep
+
+SPEC = """
+name = "tiny"
+seed = 5
+precision = "float32"
+duration = 0.6
+settle = 0.1
+substeps = 4
+chunk_size = {chunk}
+block = 2
+controllers = ["pid", "bsc"]
+scenarios = ["s30_050", {{ id = "far", amp = 1.0, freq = 0.5 }}]
+
+[sampling]
+design = "sobol"
+n = 6
+
+[params.plant]
+m = {{ dist = "loguniform", low = 20.0, high = 300.0 }}
+[params.friction]
+sigma0 = {{ values = [1e4, 1e8] }}
+Fs_ratio = {{ dist = "uniform", low = 1.0, high = 2.0 }}
+[params.sensors]
+p_noise = {{ dist = "uniform", low = 0.0, high = 2e4 }}
+"""
+N_ROWS = 2 * 2 * 2 * 6
+
+
+def write_spec(tmp_path, chunk=8, name="spec.toml", text=SPEC):
+    p = tmp_path / name
+    p.write_text(text.format(chunk=chunk))
+    return p
+
+
+def load(path) -> pd.DataFrame:
+    return pd.read_parquet(path).sort_values("variation_id").reset_index(drop=True)
+
+
+def assert_same_rows(a: pd.DataFrame, b: pd.DataFrame):
+    assert list(a.columns) == list(b.columns)
+    assert len(a) == len(b)
+    pd.testing.assert_frame_equal(a, b, check_exact=True)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The uninterrupted single-process dataset, chunk size 8."""
+    d = tmp_path_factory.mktemp("ref")
+    spec = write_spec(d)
+    info = run_sweep(parse_spec(spec.read_text()), d / "out", quiet=True)
+    assert info["complete"] and info["rows_simulated"] == N_ROWS
+    return d / "out", load(d / "out")
+
+
+def test_rows_schema_and_readers(reference):
+    out, df = reference
+    s = parse_spec(SPEC.format(chunk=8))
+    assert len(df) == N_ROWS and df["variation_id"].tolist() == list(range(N_ROWS))
+    for c in ("variation_id", "sample_id", "controller", "scenario", *column_names(s), *METRIC_COLUMNS):
+        assert c in df.columns, c
+    assert df["diverged"].dtype == bool and pd.api.types.is_string_dtype(df["controller"])
+    assert set(df["controller"]) == {"pid", "bsc"} and set(df["scenario"]) == {"s30_050", "far"}
+    # parts: one per chunk, atomic names only, readable by pyarrow datasets
+    parts = sorted(p.name for p in out.iterdir() if p.suffix == ".parquet")
+    assert parts == [f"part-{i:06d}.parquet" for i in range(N_ROWS // 8)]
+    assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
+    assert ds.dataset(out, format="parquet").count_rows() == N_ROWS
+    manifest = json.loads((out / "_manifest.json").read_text())
+    assert manifest["complete"] and manifest["rows_present"] == N_ROWS
+    try:
+        import duckdb
+    except ImportError:
+        return
+    assert duckdb.sql(f"select count(*) from read_parquet('{out}/*.parquet')").fetchone()[0] == N_ROWS
+
+
+def test_metadata(reference):
+    out, _ = reference
+    meta = json.loads(pq.read_schema(out / "part-000000.parquet").metadata[b"ehss"])
+    for k in ("schema_version", "spec", "spec_hash", "ehss_jax", "jax", "precision", "device_count",
+              "process_count", "seed"):
+        assert k in meta, k
+    assert meta["precision"] == "float32" and meta["seed"] == 5 and meta["jax"] == jax.__version__
+    assert 'name = "tiny"' in meta["spec"]
+    assert meta["spec_hash"] == parse_spec(SPEC.format(chunk=8)).hash
+
+
+def test_values_match_direct_simulation_and_divergence_is_flagged(tmp_path, reference):
+    """A row's metrics equal a direct run built from the row's own parameter columns.
+
+    In float64: in float32 a vmapped block and a single run round differently and the 1 um
+    quantiser can turn that into a visible difference; in float64 it cannot.
+    """
+    _, df32 = reference
+    assert df32.loc[df32.scenario == "far", "diverged"].all()  # a 1 m amplitude drives the piston out of its stroke
+    assert df32.loc[df32.scenario == "far", "rmse_mm"].isna().all()
+    assert not df32.loc[df32.scenario == "s30_050", "diverged"].any()
+    run_sweep(parse_spec(SPEC.format(chunk=8), overrides={"precision": "float64"}), tmp_path / "f64", quiet=True)
+    df = load(tmp_path / "f64")
+    cfg = E.SimConfig(duration=0.6, substeps=4, precision="float64")
+    for i in (0, 5, 13, 29, 40):
+        r = df.iloc[i]
+        setup = E.paper()
+        for path in (p for p in df.columns if "." in p and p != "friction.Fs_ratio"):
+            group = path.split(".")[0]
+            if group in ("pid", "bsc", "wfc") and group != r["controller"]:
+                continue
+            setup = E.params.replace_path(setup, path, float(r[path]))
+        key = jax.random.fold_in(jax.random.fold_in(jax.random.key(5), int(r["sample_id"])), int(r["scenario_index"]))
+        m = E.simulate_jit(r["controller"], setup.gains(r["controller"]), setup.params, setup.scenario, key, cfg,
+                           setup.model).metrics
+        assert bool(m.diverged) == r["diverged"]
+        if not r["diverged"]:
+            np.testing.assert_allclose(float(m.rmse_mm), r["rmse_mm"], rtol=1e-9)
+            np.testing.assert_allclose(float(m.u_peak), r["u_peak"], rtol=1e-9)
+    # float32 and float64 sweeps agree where the loop is well conditioned
+    ok = ~df["diverged"]
+    np.testing.assert_allclose(df32.loc[ok, "rmse_mm"], df.loc[ok, "rmse_mm"], rtol=0.05)
+
+
+def test_same_values_whatever_the_chunk_size(tmp_path, reference):
+    _, ref = reference
+    spec = parse_spec(SPEC.format(chunk=10))  # 24 rows per controller: chunks 10, 10, 4 (padded)
+    run_sweep(spec, tmp_path / "c10", quiet=True)
+    assert_same_rows(load(tmp_path / "c10"), ref)
+
+
+def test_resume_skips_finished_chunks(tmp_path, reference):
+    _, ref = reference
+    spec = parse_spec(SPEC.format(chunk=8))
+    out = tmp_path / "out"
+    run_sweep(spec, out, quiet=True)
+    (out / "part-000002.parquet").unlink()
+    (out / "part-000004.parquet").unlink()
+    info = run_sweep(spec, out, quiet=True)
+    assert info["rows_simulated"] == 16 and info["rows_skipped"] == N_ROWS - 16 and info["complete"]
+    assert_same_rows(load(out), ref)
+
+
+def test_different_spec_is_refused_unless_overwrite(tmp_path, capsys):
+    a = write_spec(tmp_path, name="a.toml")
+    b = write_spec(tmp_path, name="b.toml", text=SPEC.replace("seed = 5", "seed = 6"))
+    out = tmp_path / "out"
+    assert cli.main(["sweep", str(a), "--out", str(out), "--quiet"]) == 0
+    before = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
+    assert cli.main(["sweep", str(b), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "holds a different dataset" in err and "--overwrite" in err
+    assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == before  # untouched
+    assert cli.main(["sweep", str(a), "--out", str(out), "--quiet", "--chunk-size", "4"]) == 2
+    assert "chunk_size" in capsys.readouterr().err
+    assert cli.main(["sweep", str(b), "--out", str(out), "--quiet", "--overwrite"]) == 0
+    meta = json.loads(pq.read_schema(out / "part-000000.parquet").metadata[b"ehss"])
+    assert meta["seed"] == 6
+
+
+def _ehss(*args, env=None, **kw):
+    exe = Path(sys.executable).with_name("ehss")
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "ehss_jax.cli"]
+    full_env = {**os.environ, **(env or {})}
+    return subprocess.Popen(cmd + list(args), env=full_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, **kw)
+
+
+SLOW_SPEC = SPEC.replace("duration = 0.6", "duration = 1.5").replace("n = 6", "n = 24")
+
+
+def test_sigkill_then_resume_gives_the_uninterrupted_rows(tmp_path):
+    spec = write_spec(tmp_path, chunk=8, text=SLOW_SPEC)
+    clean = tmp_path / "clean"
+    p = _ehss("sweep", str(spec), "--out", str(clean), "--quiet")
+    assert p.wait(timeout=600) == 0, p.stderr.read()
+    killed = tmp_path / "killed"
+    for delay_parts in (1, 3):  # kill twice, at different points
+        p = _ehss("sweep", str(spec), "--out", str(killed), "--quiet")
+        deadline = time.time() + 300
+        while time.time() < deadline:
+            have = len(list(killed.glob("part-*.parquet"))) if killed.exists() else 0
+            if have >= delay_parts or p.poll() is not None:
+                break
+            time.sleep(0.05)
+        p.send_signal(signal.SIGKILL)
+        p.wait(timeout=60)
+    p = _ehss("sweep", str(spec), "--out", str(killed), "--quiet")
+    out, err = p.communicate(timeout=600)
+    assert p.returncode == 0, err
+    assert "already present" in out
+    assert not list(killed.glob(".*.tmp"))
+    assert_same_rows(load(killed), load(clean))
+
+
+def test_ctrl_c_finishes_the_chunk_and_exits_cleanly(tmp_path):
+    spec = write_spec(tmp_path, chunk=8, text=SLOW_SPEC)
+    out = tmp_path / "out"
+    p = _ehss("sweep", str(spec), "--out", str(out), "--quiet")
+    deadline = time.time() + 300
+    while time.time() < deadline and not (out.exists() and list(out.glob("part-*.parquet"))):
+        time.sleep(0.05)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=300)
+    assert p.returncode == 130, err
+    assert "rerun the same command to resume" in err
+    n_parts = len(list(out.glob("part-*.parquet")))
+    assert 1 <= n_parts < 12
+    manifest = json.loads((out / "_manifest.json").read_text())
+    assert manifest["complete"] is False and len(manifest["parts"]) == n_parts
+
+
+def test_two_forced_cpu_devices_equal_one(tmp_path, reference):
+    _, ref = reference
+    spec = write_spec(tmp_path, chunk=8)
+    p = _ehss("sweep", str(spec), "--out", str(tmp_path / "d2"), "--quiet",
+              env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+    out, err = p.communicate(timeout=600)
+    assert p.returncode == 0, err
+    meta = json.loads(pq.read_schema(tmp_path / "d2" / "part-000000.parquet").metadata[b"ehss"])
+    assert meta["device_count"] == 2
+    assert_same_rows(load(tmp_path / "d2"), ref)
+    # a chunk that does not split into whole blocks is refused before anything runs
+    p = _ehss("sweep", str(write_spec(tmp_path, chunk=7, name="odd.toml")), "--out", str(tmp_path / "odd"),
+              env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+    _, err = p.communicate(timeout=300)
+    assert p.returncode == 2 and "multiple of 2" in err and not (tmp_path / "odd").exists()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_with_jax_distributed_equal_one(tmp_path, reference):
+    _, ref = reference
+    spec = write_spec(tmp_path, chunk=8)
+    out = tmp_path / "mp"
+    out.mkdir()
+    port = _free_port()
+    procs = [_ehss("sweep", str(spec), "--out", str(out), "--quiet", "--coordinator", f"127.0.0.1:{port}",
+                   "--num-processes", "2", "--process-id", str(i)) for i in range(2)]
+    results = [p.communicate(timeout=600) for p in procs]
+    for p, (_, err) in zip(procs, results):
+        assert p.returncode == 0, err
+    metas = {json.loads(pq.read_schema(f).metadata[b"ehss"])["process_count"] for f in out.glob("part-*.parquet")}
+    assert metas == {2}
+    assert_same_rows(load(out), ref)
+    assert json.loads((out / "_manifest.json").read_text())["complete"]
