@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test table sweep clean
+.PHONY: install test table sweep tune bench-tune clean
 
 # The venv is rebuilt when pyproject.toml changes (the stamp is older than it).
 $(STAMP): pyproject.toml
@@ -21,6 +21,15 @@ test: $(STAMP)
 # The default sweep: sweeps/monte_carlo.toml into results/monte_carlo/ (resumes if interrupted).
 sweep: $(STAMP)
 	$(BIN)/ehss sweep sweeps/monte_carlo.toml
+
+# Tune all three controllers by the same procedure, then Table 2 with the tuned gains.
+TUNED := results/tune/tune_pid/gains.json results/tune/tune_bsc/gains.json results/tune/tune_wfc/gains.json
+tune: $(STAMP)
+	for c in pid bsc wfc; do $(BIN)/ehss tune sweeps/tune_$$c.toml --quiet || exit 1; done
+	$(BIN)/ehss table $(foreach g,$(TUNED),--gains $(g)) --out results/table2_tuned.parquet
+
+bench-tune: $(STAMP)
+	$(BIN)/python benchmarks/tune_compare.py sweeps/tune_pid.toml
 
 table: $(STAMP)
 	$(BIN)/ehss table --out results/table2.parquet

@@ -42,7 +42,8 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sensors", choices=sorted(SENSOR_PRESETS), default="bench", help="sensor preset (default bench)")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="GROUP.FIELD=VALUE",
                    help="override a parameter, e.g. plant.m=80, friction.sigma0=1e6, pid.kp=400 (repeatable)")
-    p.add_argument("--gains", metavar="FILE.json", help="gains file (default: the shipped default gains)")
+    p.add_argument("--gains", metavar="FILE.json", action="append", default=[],
+                   help="gains file applied over the shipped defaults (repeatable, later files win)")
     p.add_argument("--duration", type=_positive_float("--duration"), default=8.0, help="simulated time [s] (default 8)")
     p.add_argument("--rate", type=_positive_float("--rate"), default=1000.0, help="control sample rate [Hz]")
     p.add_argument("--substeps", type=int, default=10, help="plant substeps per sample (default 10)")
@@ -77,6 +78,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-processes", type=int, default=1, help="processes in a multi-host run (default 1)")
     p.add_argument("--process-id", type=int, default=0, help="this process's index in [0, num-processes)")
 
+    p = sub.add_parser("tune", help="tune one controller's gains by gradient descent through the closed loop")
+    p.add_argument("spec", metavar="SPEC.toml", help="tune specification (a sweep spec with a [tune] table)")
+    p.add_argument("--out", metavar="DIR", help="output directory (default results/tune/<name>/)")
+    p.add_argument("--quiet", action="store_true", help="only the final summary")
+
     p = sub.add_parser("search-gains", help="rerun the seeded search that produced the default gains")
     p.add_argument("--n", type=int, default=256, help="candidates per round per controller (default 256)")
     p.add_argument("--seed", type=int, default=0)
@@ -91,7 +97,9 @@ def _setup_from(args, scenario: str | None = None):
     from .params import apply_overrides, paper
 
     setup = paper(default_gains=False)
-    setup = apply_gains(setup, read_gains_file(args.gains) if args.gains else default_gains())
+    setup = apply_gains(setup, default_gains())
+    for path in args.gains:
+        setup = apply_gains(setup, read_gains_file(path))
     setup = setup._replace(sensors=SENSOR_PRESETS[args.sensors])
     if scenario is None:
         fixed = [s for s in args.sets if s.strip().startswith("scenario.")]
@@ -177,7 +185,7 @@ def cmd_table(args) -> int:
           f"(15 closed loops x {config.n_steps} samples x {config.substeps} substeps)")
     if args.out:
         meta = {"kind": "table2", "sensors": args.sensors, "precision": args.precision, "seed": args.seed,
-                "duration_s": args.duration, "sets": args.sets, "gains": args.gains or "default",
+                "duration_s": args.duration, "sets": args.sets, "gains": args.gains or ["default"],
                 "ordering": ordering(df), "ehss_jax": __version__, "jax": jax.__version__, **timing}
         write_parquet(df, args.out, meta)
         print(f"wrote {args.out}")
@@ -213,6 +221,8 @@ def cmd_sweep(args) -> int:
         raise UsageError("--overwrite is not supported with several processes: clear the directory first")
     spec = load_spec(args.spec, overrides={"chunk_size": args.chunk_size, "precision": args.precision,
                                            "out": args.out})
+    if spec.tune is not None:
+        raise UsageError(f"{args.spec} is a tune spec (it has a [tune] table): run it with 'ehss tune'")
     if spec.precision == "float64":
         from . import enable_x64
 
@@ -260,13 +270,35 @@ def cmd_sweep(args) -> int:
     return 0
 
 
-COMMANDS = {"simulate": cmd_simulate, "table": cmd_table, "sweep": cmd_sweep, "search-gains": cmd_search_gains}
+def cmd_tune(args) -> int:
+    from .tune import load_tune, run_tune
+
+    spec, cfg = load_tune(args.spec)
+    if spec.precision == "float64":
+        from . import enable_x64
+
+        enable_x64()
+    say = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr))
+    info = run_tune(spec, cfg, args.out, log=say, quiet=args.quiet)
+    mem = info["peak_bytes_step"]
+    print(f"{info['controller']}: loss {info['loss_before']:.4g} -> {info['loss_after']:.4g} (training), "
+          f"validation {info['validation_before']:.4g} -> {info['validation_after']:.4g} "
+          f"(best at step {info['best_step']} of {info['steps_run']}); {info['variations_spent']} variations, "
+          f"{info['wall_s']:.1f} s + {info['compile_s']:.1f} s compile"
+          + (f", step program {mem / 2**20:.0f} MiB" if mem else ""))
+    print("tuned gains: " + ", ".join(f"{k} = {v:.5g}" for k, v in info["gains_after"].items()))
+    print(f"wrote {info['out_dir']}/gains.json, history.parquet, summary.json")
+    return 0
+
+
+COMMANDS = {"simulate": cmd_simulate, "table": cmd_table, "sweep": cmd_sweep, "tune": cmd_tune,
+            "search-gains": cmd_search_gains}
 
 
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)  # argparse itself exits 2 on unknown choices
-    if args.command != "sweep" and args.precision == "float64":  # a sweep decides once its spec is read
+    if args.command not in ("sweep", "tune") and args.precision == "float64":  # specs decide for themselves
         from . import enable_x64
 
         enable_x64()

@@ -278,6 +278,9 @@ class SimConfig(NamedTuple):
         substeps: plant integration substeps per control sample [-].
         record_every: record one trajectory point every this many samples (0: none).
         precision: "float32" or "float64".
+        checkpoint_every: for reverse-mode gradients, rematerialise the scan in blocks of
+            this many samples (``jax.checkpoint``), so memory grows with
+            n_steps/checkpoint_every + checkpoint_every instead of n_steps (0: off).
     """
 
     duration: float = 8.0
@@ -285,6 +288,7 @@ class SimConfig(NamedTuple):
     substeps: int = 10
     record_every: int = 0
     precision: str = "float64"
+    checkpoint_every: int = 0
 
     @property
     def n_steps(self) -> int:

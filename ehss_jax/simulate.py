@@ -151,6 +151,16 @@ def simulate(controller: str, gains, params: Params, scenario: Scenario, key, co
             return carry, recs[0]
 
         carry, traj = jax.lax.scan(block, carry0, steps.reshape(n_steps // R, R))
+    elif config.checkpoint_every:
+        K = config.checkpoint_every
+        if n_steps % K:
+            raise ValueError(f"checkpoint_every = {K} must divide the number of samples {n_steps}")
+
+        @jax.checkpoint
+        def segment(carry, ks):
+            return jax.lax.scan(body, carry, ks)[0], None
+
+        carry, traj = jax.lax.scan(segment, carry0, steps.reshape(n_steps // K, K))
     else:
         carry, traj = jax.lax.scan(body, carry0, steps)
     _, _, aux, acc = carry

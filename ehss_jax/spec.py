@@ -45,7 +45,7 @@ TOP_KEYS = {
     "name": str, "description": str, "seed": int, "precision": str, "duration": float, "settle": float,
     "rate": float, "substeps": int, "chunk_size": int, "block": int, "out": str, "rmse_spec_mm": float, "sensors": str,
     "controllers": list, "scenarios": list, "gains_file": str, "gains": dict, "sampling": dict, "params": dict,
-    "maps": list,
+    "maps": list, "tune": dict,
 }
 SAMPLING_KEYS = {"design": str, "n": int}
 GRID_KINDS = ("values", "linspace", "logspace")
@@ -82,6 +82,7 @@ class Spec:
     dists: list = field(default_factory=list)  # [(path, Distribution)]
     design: str = "sobol"
     n_samples: int = 1
+    tune: dict | None = None  # the raw [tune] table of a tune spec (validated by ehss_jax.tune)
 
     # --- sizes ----------------------------------------------------------------
     @property
@@ -433,6 +434,7 @@ def parse_spec(text: str, source: str = "spec", overrides: dict | None = None, b
         raise SpecError("params.friction: give friction.Fs or friction.Fs_ratio, not both")
     if "maps" in values:
         _parse_maps(values["maps"], spec, params)
+    spec.tune = values.get("tune")
     if spec.dists:
         if "n" not in sampling:
             raise SpecError("sampling.n: required when a parameter has a distribution")

@@ -63,20 +63,25 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
             os.unlink(tmp)
 
 
-def write_part(out_dir: Path, chunk: int, table: pa.Table, tag: str = "") -> Path:
-    """Write one chunk's table atomically; returns the final path."""
-    final = out_dir / part_name(chunk)
-    tmp = out_dir / f".{final.name}.{tag}{os.getpid()}.tmp"
+def write_table_atomic(path: Path, table: pa.Table, tag: str = "") -> Path:
+    """Write a Parquet file under a hidden temporary name, fsync, rename: it exists whole or not at all."""
+    path = Path(path)
+    tmp = path.parent / f".{path.name}.{tag}{os.getpid()}.tmp"
     try:
         pq.write_table(table, tmp, compression="zstd")
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
-        os.replace(tmp, final)
-        _fsync_dir(out_dir)
+        os.replace(tmp, path)
+        _fsync_dir(path.parent)
     finally:
         if tmp.exists():
             tmp.unlink()
-    return final
+    return path
+
+
+def write_part(out_dir: Path, chunk: int, table: pa.Table, tag: str = "") -> Path:
+    """Write one chunk's table atomically; returns the final path."""
+    return write_table_atomic(out_dir / part_name(chunk), table, tag)
 
 
 def finished_chunks(out_dir: Path) -> set[int]:

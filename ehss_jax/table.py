@@ -104,27 +104,16 @@ def format_table(df: pd.DataFrame) -> str:
 
 
 def write_parquet(df: pd.DataFrame, path, meta: dict) -> None:
-    """Write the table atomically with key-value metadata (``ehss`` key, JSON)."""
-    import os
-    import tempfile
+    """Write a table atomically with key-value metadata (``ehss`` key, JSON)."""
     from pathlib import Path
 
     import pyarrow as pa
-    import pyarrow.parquet as pq
+
+    from .store import write_table_atomic
 
     table = pa.Table.from_pandas(df, preserve_index=False)
     md = dict(table.schema.metadata or {})
     md[b"ehss"] = json.dumps(meta, default=str).encode()
-    table = table.replace_schema_metadata(md)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        pq.write_table(table, tmp)
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    write_table_atomic(path, table.replace_schema_metadata(md))

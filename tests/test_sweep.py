@@ -267,3 +267,13 @@ def test_two_processes_with_jax_distributed_equal_one(tmp_path, reference):
     assert metas == {2}
     assert_same_rows(load(out), ref)
     assert json.loads((out / "_manifest.json").read_text())["complete"]
+
+
+def test_one_compile_per_controller_for_all_chunks(tmp_path):
+    from ehss_jax.sweep import _block_program
+
+    spec = parse_spec(SPEC.format(chunk=4).replace("duration = 0.6", "duration = 0.25"))  # a config of its own
+    before = _block_program._cache_size()
+    info = run_sweep(spec, tmp_path / "out", quiet=True)
+    assert info["chunks"] == 12 and info["complete"]
+    assert _block_program._cache_size() - before == 2  # pid and bsc, each compiled once for 6 chunks
