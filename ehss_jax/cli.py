@@ -285,7 +285,7 @@ def cmd_tune(args) -> int:
           f"validation {info['validation_before']:.4g} -> {info['validation_after']:.4g} "
           f"(best at step {info['best_step']} of {info['steps_run']}); {info['variations_spent']} variations, "
           f"{info['wall_s']:.1f} s + {info['compile_s']:.1f} s compile"
-          + (f", step program {mem / 2**20:.0f} MiB" if mem else ""))
+          + (f", step program {mem / 2**20:.2f} MiB (XLA memory analysis)" if mem else ""))
     print("tuned gains: " + ", ".join(f"{k} = {v:.5g}" for k, v in info["gains_after"].items()))
     print(f"wrote {info['out_dir']}/gains.json, history.parquet, summary.json")
     return 0

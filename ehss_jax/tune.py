@@ -225,7 +225,8 @@ def make_loss(spec: Spec, cfg: TuneConfig, config: SimConfig):
         base = _aggregate(r, cfg)
         umax = setup.params.plant.umax
         effort = jnp.mean(jnp.where(div, 0.0, m.u_rms) ** 2)
-        over = jnp.mean(jnp.where(div, 0.0, jax.nn.relu(m.u_peak / umax - 1.0)) ** 2)
+        # capped, so that a command of thousands of volts (a loop far off) cannot swamp the loss
+        over = jnp.mean(jnp.where(div, 0.0, jnp.minimum(jax.nn.relu(m.u_peak / umax - 1.0), 10.0)) ** 2)
         total = base + cfg.effort_weight * effort + cfg.saturation_weight * over
         aux = {"loss": total, "objective": base, "n_diverged": jnp.sum(div),
                "median_rmse_mm": jnp.nanmedian(jnp.where(div, jnp.nan, m.rmse_mm))}
@@ -244,8 +245,10 @@ def make_step(loss, cfg: TuneConfig, opt):
             g, aux = jax.jacfwd(loss, has_aux=True)(phi, batch)
         else:
             g, aux = jax.grad(loss, has_aux=True)(phi, batch)
-            g = jnp.where(jnp.isfinite(g), g, 0.0)
-        return g, aux
+        # Sensitivities of a loop near instability grow exponentially with the horizon and can
+        # overflow (float32 first); such entries carry no usable direction and are dropped.
+        finite = jnp.isfinite(g)
+        return jnp.where(finite, g, 0.0), {**aux, "grad_nonfinite": jnp.sum(~finite)}
 
     def step(phi, opt_state, batch):
         g, aux = grad_fn(phi, batch)
@@ -307,7 +310,7 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
     start_val = evaluate(phi, "val")
     best = {"val": start_val["loss"], "phi": np.asarray(phi), "step": 0}
     history = [{"step": 0, "train_loss": start_train["loss"], "val_loss": start_val["loss"],
-                "grad_norm": math.nan, "n_diverged": start_train["n_diverged"], "variations": n_train + n_val,
+                "grad_norm": math.nan, "grad_nonfinite": 0, "n_diverged": start_train["n_diverged"], "variations": n_train + n_val,
                 "wall_s": 0.0, **{f"gain.{n}": cfg.init[n] for n in cfg.gains}}]
     spent = n_train + n_val
     t_run = time.perf_counter()
@@ -320,6 +323,7 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
         aux = {a: float(v) for a, v in aux.items()}
         spent += n_train
         row = {"step": k, "train_loss": aux["loss"], "val_loss": math.nan, "grad_norm": aux["grad_norm"],
+               "grad_nonfinite": aux["grad_nonfinite"],
                "n_diverged": aux["n_diverged"], "variations": spent, "wall_s": time.perf_counter() - t_run,
                **{f"gain.{n}": float(np.exp(phi[i])) for i, n in enumerate(cfg.gains)}}
         since_best += 1
@@ -327,7 +331,7 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
             v = evaluate(phi, "val")
             spent += n_val
             row["val_loss"], row["variations"] = v["loss"], spent
-            if v["loss"] < best["val"]:
+            if v["loss"] < best["val"] and np.all(np.isfinite(np.asarray(phi))):
                 best = {"val": v["loss"], "phi": np.asarray(phi), "step": k}
                 since_best = 0
             if not quiet:
