@@ -35,6 +35,10 @@ def main(argv=None):
     ap.add_argument("--out", default="benchmarks/RESULTS.md")
     args = ap.parse_args(argv)
     spec, cfg = load_tune(args.spec)
+    if spec.precision == "float64":
+        import ehss_jax
+
+        ehss_jax.enable_x64()
     if args.steps:
         cfg.steps = args.steps
     cfg.patience = cfg.steps + 1  # the comparison runs every method to its full budget

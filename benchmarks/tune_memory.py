@@ -23,11 +23,16 @@ def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
     path = argv[0] if argv else "sweeps/tune_pid.toml"
     rows = []
+    if load_tune(path)[0].precision == "float64":
+        import ehss_jax
+
+        ehss_jax.enable_x64()
     for duration in (1.0, 2.0, 4.0):
         spec, cfg = load_tune(path, overrides={"duration": duration, "settle": 0.5})
         batch = make_batch(spec, spec.seed, spec.n_samples)
         n = spec.config().n_steps
-        phi = jnp.log(jnp.array([cfg.init[k] for k in cfg.gains], dtype=jnp.float32))
+        dtype = jnp.float64 if spec.precision == "float64" else jnp.float32
+        phi = jnp.log(jnp.array([cfg.init[k] for k in cfg.gains], dtype=dtype))
         variants = {
             "forward value": (spec.config(), lambda L: (lambda p: L(p, batch)[0])),
             "forward-mode gradient (jacfwd)": (spec.config(), lambda L: jax.jacfwd(lambda p: L(p, batch)[0])),
@@ -46,7 +51,7 @@ def main(argv=None):
             print(rows[-1], flush=True)
     base = {d: t for d, nm, _, t in rows if nm == "forward value"}
     lines = [f"\n## Tuning gradient memory against the horizon ({datetime.date.today().isoformat()})\n",
-             f"`python benchmarks/tune_memory.py {path}`: {len(batch[1])} runs per batch, float32, "
+             f"`python benchmarks/tune_memory.py {path}`: {len(batch[1])} runs per batch, {spec.precision}, "
              f"{len(cfg.gains)} tuned gains, JAX {jax.__version__} on {jax.devices()[0].platform}. "
              "Memory from XLA's memory analysis of the compiled program (arguments + outputs + temporaries).\n",
              "| horizon s | program | memory MiB | run s | run / forward value |", "|---|---|---|---|---|"]
