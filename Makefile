@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test table sweep tune bench-tune clean
+.PHONY: install test table sweep tune bench-tune report clean
 
 # The venv is rebuilt when pyproject.toml changes (the stamp is older than it).
 $(STAMP): pyproject.toml
@@ -27,6 +27,15 @@ TUNED := results/tune/tune_pid/gains.json results/tune/tune_bsc/gains.json resul
 tune: $(STAMP)
 	for c in pid bsc wfc; do $(BIN)/ehss tune sweeps/tune_$$c.toml --quiet || exit 1; done
 	$(BIN)/ehss table $(foreach g,$(TUNED),--gains $(g)) --out results/table2_tuned.parquet
+
+# The report on the default datasets; each is produced first if missing (sweeps resume, so a
+# finished one costs nothing).
+report: $(STAMP)
+	$(BIN)/ehss sweep sweeps/monte_carlo.toml --quiet
+	$(BIN)/ehss sweep sweeps/robustness_map.toml --quiet
+	test -f results/tune/tune_wfc/gains.json || $(MAKE) tune
+	$(BIN)/ehss report results/monte_carlo results/robustness_map results/tune/tune_pid results/tune/tune_bsc \
+		results/tune/tune_wfc --out results/report
 
 bench-tune: $(STAMP)
 	$(BIN)/python benchmarks/tune_compare.py sweeps/tune_pid.toml

@@ -83,6 +83,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", help="output directory (default results/tune/<name>/)")
     p.add_argument("--quiet", action="store_true", help="only the final summary")
 
+    p = sub.add_parser("report", help="HTML robustness report from sweep datasets and tuning results")
+    p.add_argument("inputs", nargs="+", metavar="RESULTS_DIR", help="sweep dataset or tuning output directories")
+    p.add_argument("--out", metavar="DIR", default="results/report", help="report folder (default results/report)")
+    p.add_argument("--no-simulate", action="store_true",
+                   help="skip the sections that simulate (Table 2, tracking): only the given results")
+
     p = sub.add_parser("search-gains", help="rerun the seeded search that produced the default gains")
     p.add_argument("--n", type=int, default=256, help="candidates per round per controller (default 256)")
     p.add_argument("--seed", type=int, default=0)
@@ -291,14 +297,30 @@ def cmd_tune(args) -> int:
     return 0
 
 
-COMMANDS = {"simulate": cmd_simulate, "table": cmd_table, "sweep": cmd_sweep, "tune": cmd_tune,
+def cmd_report(args) -> int:
+    from .report import ReportError, build_report, classify
+
+    try:
+        for p in args.inputs:  # every input is checked before anything is written
+            classify(p)
+    except ReportError as exc:
+        raise UsageError(str(exc)) from None
+    from . import enable_x64
+
+    enable_x64()
+    index = build_report(args.inputs, args.out, simulate=not args.no_simulate)
+    print(f"wrote {index}")
+    return 0
+
+
+COMMANDS = {"simulate": cmd_simulate, "table": cmd_table, "sweep": cmd_sweep, "tune": cmd_tune, "report": cmd_report,
             "search-gains": cmd_search_gains}
 
 
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)  # argparse itself exits 2 on unknown choices
-    if args.command not in ("sweep", "tune") and args.precision == "float64":  # specs decide for themselves
+    if getattr(args, "precision", None) == "float64" and args.command not in ("sweep", "tune"):  # specs decide
         from . import enable_x64
 
         enable_x64()

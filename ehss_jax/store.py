@@ -145,8 +145,8 @@ def remove_stale_temporaries(out_dir: Path, tag: str) -> None:
         p.unlink(missing_ok=True)
 
 
-def write_manifest(out_dir: Path, identity: dict) -> dict:
-    """Rewrite the manifest from the parts present; returns it."""
+def write_manifest(out_dir: Path, identity: dict, last_run: dict | None = None) -> dict:
+    """Rewrite the manifest from the parts present (plus what the last run reports); returns it."""
     parts = sorted(finished_chunks(out_dir))
     rows = 0
     entries = []
@@ -159,5 +159,7 @@ def write_manifest(out_dir: Path, identity: dict) -> dict:
         "n_rows": identity["n_rows"], "n_chunks": identity["n_chunks"], "rows_present": rows,
         "complete": len(parts) == identity["n_chunks"], "parts": entries,
     }
+    if last_run:
+        manifest["last_run"] = last_run
     atomic_write_bytes(out_dir / MANIFEST_FILE, (json.dumps(manifest, indent=2) + "\n").encode())
     return manifest

@@ -221,7 +221,12 @@ def run_sweep(spec: Spec, out_dir: Path | None = None, overwrite: bool = False, 
                 break
     bar.close()
     wall = time.perf_counter() - t0
-    manifest = store.write_manifest(out_dir, ident)
+    import datetime
+
+    manifest = store.write_manifest(out_dir, ident, {
+        "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "wall_s": round(wall, 2), "rows_simulated": sim_rows, "process_id": process_id,
+        "ehss_jax": __version__, "jax": jax.__version__, "devices": len(devices)})
     steps = spec.config().n_steps * spec.substeps
     return {
         "out_dir": str(out_dir), "rows": spec.n_rows, "rows_simulated": sim_rows, "rows_skipped": rows_done,

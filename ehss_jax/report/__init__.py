@@ -1,0 +1,355 @@
+"""Robustness report: sweep datasets and tuning results -> a self-contained HTML folder with PNG figures.
+
+``build_report(inputs, out_dir)`` accepts any dataset directory the sweep engine writes
+(``_dataset.json`` + parts) and any tuning output directory (``summary.json`` +
+``history.parquet``). Sections appear when their data does: Table 2 beside the paper
+(default and tuned gains), tracking over time, robustness maps of 2-D grids, Monte Carlo
+distributions and yield, rank-correlation sensitivity, tuning curves, provenance. The
+folder holds ``index.html``, the PNGs and the Parquet files behind its tables; nothing
+is fetched from a network.
+"""
+
+from __future__ import annotations
+
+import datetime
+import html
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..controllers import LABELS, NAMES
+from ..spec import SCHEMA_VERSION
+from . import _figures as fig
+
+REQUIRED_COLUMNS = ("variation_id", "sample_id", "controller", "scenario", "rmse_mm", "diverged")
+
+
+class ReportError(ValueError):
+    """An input is not a dataset or tuning result this report understands (exit 2)."""
+
+
+def classify(path: Path) -> tuple[str, dict]:
+    """('sweep', identity) or ('tune', summary); raises :class:`ReportError` otherwise."""
+    path = Path(path)
+    if not path.is_dir():
+        raise ReportError(f"'{path}' is not a directory")
+    if (path / "_dataset.json").is_file():
+        ident = json.loads((path / "_dataset.json").read_text())
+        if ident.get("schema_version") != SCHEMA_VERSION:
+            raise ReportError(f"'{path}': dataset schema version {ident.get('schema_version')!r}, this report "
+                              f"reads version {SCHEMA_VERSION}")
+        parts = sorted(path.glob("part-*.parquet"))
+        if not parts:
+            raise ReportError(f"'{path}': the dataset has no part files yet (run the sweep first)")
+        import pyarrow.parquet as pq
+
+        cols = set(pq.read_schema(parts[0]).names)
+        missing = [c for c in REQUIRED_COLUMNS if c not in cols]
+        if missing:
+            raise ReportError(f"'{path}': schema mismatch, columns missing: {', '.join(missing)}")
+        return "sweep", ident
+    if (path / "summary.json").is_file() and (path / "history.parquet").is_file():
+        summary = json.loads((path / "summary.json").read_text())
+        for k in ("controller", "gains_before", "gains_after", "loss_before", "loss_after"):
+            if k not in summary:
+                raise ReportError(f"'{path}': tuning summary lacks '{k}'")
+        return "tune", summary
+    raise ReportError(f"'{path}' is neither a sweep dataset (_dataset.json) nor a tuning result (summary.json)")
+
+
+# --- HTML helpers ------------------------------------------------------------------
+
+
+def _e(x) -> str:
+    return html.escape(str(x))
+
+
+def _fmt(v) -> str:
+    if isinstance(v, (bool, np.bool_)):
+        return "yes" if v else "no"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return _e(v)
+    if math.isnan(f):
+        return "&ndash;"
+    return f"{f:.4g}"
+
+
+def _table(df: pd.DataFrame, table_id: str, raw_cols: tuple = ()) -> str:
+    """HTML table; numeric cells carry their full value in data-value for machine checks."""
+    head = "".join(f"<th>{_e(c)}</th>" for c in df.columns)
+    body = []
+    for _, r in df.iterrows():
+        cells = []
+        for c in df.columns:
+            v = r[c]
+            num = isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+            attr = f' data-col="{_e(c)}" data-value="{float(v)!r}"' if num else f' data-col="{_e(c)}"'
+            cells.append(f"<td{attr}>{_fmt(v)}</td>")
+        body.append("<tr>" + "".join(cells) + "</tr>")
+    return f'<table id="{_e(table_id)}"><thead><tr>{head}</tr></thead><tbody>{"".join(body)}</tbody></table>'
+
+
+def _img(name: str, alt: str) -> str:
+    return f'<figure><img src="{_e(name)}" alt="{_e(alt)}"><figcaption>{_e(alt)}</figcaption></figure>'
+
+
+CSS = """body{font-family:system-ui,sans-serif;max-width:1150px;margin:2em auto;padding:0 1em;color:#222}
+h1{font-size:1.6em}h2{border-bottom:1px solid #ccc;padding-bottom:.2em;margin-top:2em}
+table{border-collapse:collapse;font-size:.85em;margin:.6em 0}td,th{border:1px solid #ddd;padding:.25em .5em;
+text-align:right}th{background:#f3f3f3}td[data-col=controller],td[data-col=scenario]{text-align:left}
+figure{display:inline-block;margin:.5em}img{max-width:100%}figcaption{font-size:.8em;color:#555}
+.held{color:#2a7a2a}.nothold{color:#b22}pre{background:#f7f7f7;padding:.6em;overflow-x:auto;font-size:.8em}
+nav a{margin-right:1em}"""
+
+
+# --- sections ------------------------------------------------------------------------
+
+
+def _table2_section(out: Path, tuned_gains: dict, simulate: bool) -> str:
+    if not simulate:
+        return ""
+    from ..gains import apply_gains
+    from ..params import SimConfig, paper
+    from ..table import ordering, run_table
+
+    parts = ['<h2 id="table2">Table 2 in simulation</h2>',
+             "<p>Five paper scenarios, bench sensors, float64, 8 s with metrics after 1 s, nominal plant; "
+             "ours beside the paper's experimental numbers. Verdict per scenario on the paper's claim "
+             "RMSE(PID) &gt; RMSE(BSC) &gt; RMSE(w/FC).</p>"]
+    sets = [("default gains", "table2_default", paper())]
+    if tuned_gains:
+        sets.append(("tuned gains (" + ", ".join(LABELS[c] for c in tuned_gains) + ")", "table2_tuned",
+                     apply_gains(paper(), tuned_gains)))
+    for title, key, setup in sets:
+        df, _ = run_table(setup, SimConfig())
+        df.to_parquet(out / f"{key}.parquet", index=False)
+        verdict = ordering(df)
+        show = df[["scenario", "controller", "ptp_mm", "paper_ptp_mm", "mse_mm2", "paper_mse_mm2", "rmse_mm",
+                   "paper_rmse_mm", "me_mm", "paper_me_mm", "sigma_mm", "paper_sigma_mm"]].copy()
+        show["controller"] = show["controller"].map(LABELS)
+        parts.append(f"<h3>{_e(title)}</h3>" + _table(show, key))
+        parts.append("<ul>" + "".join(
+            f'<li class="{"held" if v else "nothold"}">{_e(s)}: ordering {"holds" if v else "does not hold"}</li>'
+            for s, v in verdict.items()) + f"</ul><p>Held in {sum(verdict.values())} of {len(verdict)} scenarios.</p>")
+    return "\n".join(parts)
+
+
+def _tracking_section(out: Path, tuned_gains: dict, simulate: bool) -> str:
+    if not simulate:
+        return ""
+    import jax
+
+    from ..gains import apply_gains
+    from ..params import SimConfig, paper
+    from ..scenarios import DESCRIPTIONS, SCENARIOS
+    from ..simulate import TRAJ_FIELDS, simulate_batch
+
+    setup = apply_gains(paper(), tuned_gains) if tuned_gains else paper()
+    cfg = SimConfig(record_every=5)
+    ids = list(SCENARIOS)
+    scen = jax.tree_util.tree_map(lambda *xs: np.array(xs, dtype=float), *SCENARIOS.values())
+    keys = jax.random.split(jax.random.key(0), len(ids))
+    frames, figs = [], []
+    traj = {sid: {} for sid in ids}
+    for ctrl in NAMES:
+        res = simulate_batch(ctrl, setup.gains(ctrl), setup.params, scen, keys, cfg, setup.model)
+        arr = np.asarray(res.trajectory)
+        for i, sid in enumerate(ids):
+            d = {f: arr[i, :, j] for j, f in enumerate(TRAJ_FIELDS)}
+            traj[sid][ctrl] = d
+            frames.append(pd.DataFrame({"scenario": sid, "controller": ctrl, **d}))
+    pd.concat(frames).to_parquet(out / "trajectories.parquet", index=False)
+    for sid in ids:
+        figs.append(fig.tracking(traj[sid], sid, DESCRIPTIONS[sid], out))
+    which = "tuned" if tuned_gains else "default"
+    return ('<h2 id="tracking">Tracking and error over time</h2>'
+            f"<p>Recorded trajectories ({which} gains, bench sensors, every 5th sample; the data is in "
+            '<a href="trajectories.parquet">trajectories.parquet</a>), as in the paper\'s Figures 2 to 4.</p>'
+            + "".join(_img(f, f"tracking {f[9:-4]}") for f in figs))
+
+
+def _varied(ident: dict) -> list[tuple[str, str]]:
+    """[(param, kind)] of every varied parameter (grid axes and distributions)."""
+    out = []
+    for b in ident.get("grid_blocks", []):
+        for a in b["axes"]:
+            out.append((a["param"], a["kind"]))
+    for d in ident.get("distributions", []):
+        out.append((d["param"], d["dist"]))
+    seen, uniq = set(), []
+    for p, k in out:
+        if p not in seen:
+            seen.add(p)
+            uniq.append((p, k))
+    return uniq
+
+
+def _maps_section(name: str, df: pd.DataFrame, ident: dict, out: Path) -> str:
+    html_parts = []
+    for b in ident.get("grid_blocks", []):
+        if len(b["axes"]) != 2:
+            continue
+        sub = df[df["map"] == b["map"]] if b["map"] and "map" in df else df
+        sc = sub["scenario"].iloc[0]
+        sub = sub[sub["scenario"] == sc]
+        x, y = (b["axes"][0]["param"], b["axes"][0]["kind"]), (b["axes"][1]["param"], b["axes"][1]["kind"])
+        tag = f"{name}_{b['map'] or 'grid'}"
+        figs = []
+        ctrls = list(dict.fromkeys(sub["controller"]))
+        for c in ctrls:
+            figs.append(fig.heatmap(sub[sub.controller == c], x, y, "rmse_mm", f"{LABELS[c]}: RMSE, {sc}",
+                                    f"map_{tag}_{c}.png", out))
+        for a in ("pid", "bsc"):
+            if a in ctrls and "wfc" in ctrls:
+                figs.append(fig.heatmap(sub, x, y, "rmse_mm", f"RMSE ratio {LABELS[a]} / w/FC, {sc}",
+                                        f"map_{tag}_{a}_over_wfc.png", out, ratio_of=(a, "wfc")))
+        n_div = int(sub["diverged"].sum())
+        html_parts.append(f"<h3>{_e(name)}: {_e(b['map'] or 'grid')} ({_e(x[0])} x {_e(y[0])}, scenario "
+                          f"{_e(sc)})</h3><p>{len(sub)} runs, {n_div} diverged (black cells). Median RMSE per "
+                          "cell; colour scales are logarithmic.</p>" + "".join(_img(f, f) for f in figs))
+    if not html_parts:
+        return ""
+    return '<h2 id="maps">Robustness maps</h2>' + "".join(html_parts)
+
+
+def _mc_section(name: str, df: pd.DataFrame, ident: dict, out: Path) -> str:
+    if not ident.get("distributions"):
+        return ""
+    spec_mm = float(ident.get("rmse_spec_mm", 0.05))
+    figs = [fig.cdf(df, f"{name}: RMSE distribution", f"cdf_{name}.png", out),
+            fig.yield_curve(df, spec_mm, f"{name}: yield against the RMSE threshold", f"yield_{name}.png", out)]
+    summary = []
+    for c, g in df.groupby("controller", sort=False):
+        ok = g.loc[~g["diverged"], "rmse_mm"]
+        summary.append({"controller": LABELS[c], "runs": len(g), "median_rmse_mm": ok.median(),
+                        "p95_rmse_mm": ok.quantile(0.95), f"yield_at_{spec_mm:g}mm": (ok < spec_mm).sum() / len(g),
+                        "diverged": int(g["diverged"].sum())})
+    summary = pd.DataFrame(summary)
+    varied = [p for p, _ in _varied(ident) if p in df.columns]
+    keyed = df.assign(_key=df["rmse_mm"].fillna(np.inf))  # diverged runs are the worst
+    worst = pd.concat([g.sort_values("_key", ascending=False, kind="stable").head(10)
+                       for _, g in keyed.groupby("controller", sort=False)]).drop(columns="_key")
+    cols = ["variation_id", "controller", "scenario", "rmse_mm", "diverged"] + varied
+    worst = worst[cols].copy()
+    worst["controller"] = worst["controller"].map(LABELS)
+    worst.to_parquet(out / f"worst_{name}.parquet", index=False)
+    return (f'<h2 id="mc-{_e(name)}">Monte Carlo: {_e(name)}</h2>'
+            f"<p>{len(df)} runs over {df['sample_id'].nunique()} plant variations.</p>"
+            + _table(summary, f"mc_summary_{name}") + "".join(_img(f, f) for f in figs)
+            + f"<h3>The ten worst variations per controller</h3>" + _table(worst, f"worst_{name}"))
+
+
+def _sensitivity_section(name: str, df: pd.DataFrame, ident: dict, out: Path) -> str:
+    from scipy.stats import spearmanr
+
+    varied = [p for p, _ in _varied(ident) if p in df.columns and df[p].nunique() > 1]
+    if not varied:
+        return ""
+    corr = {}
+    for c, g in df.groupby("controller", sort=False):
+        r = g["rmse_mm"].fillna(np.inf).to_numpy()  # a diverged run ranks worst
+        corr[c] = {p: spearmanr(g[p].to_numpy(), r).correlation for p in varied}
+    corr = pd.DataFrame(corr).fillna(0.0)
+    corr = corr.loc[corr.abs().max(axis=1).sort_values().index]
+    f = fig.sensitivity(corr, f"{name}: which parameters drive RMSE", f"sensitivity_{name}.png", out)
+    table = corr.iloc[::-1].reset_index().rename(columns={"index": "parameter", **LABELS})
+    return (f'<h2 id="sens-{_e(name)}">Sensitivity: {_e(name)}</h2><p>Spearman rank correlation between each '
+            "varied parameter and RMSE (diverged runs rank worst), for any design. Variance-based (Sobol) "
+            "indices need a Saltelli-type design, which the sweep engine does not offer yet.</p>"
+            + _img(f, f) + _table(table, f"sensitivity_{name}"))
+
+
+def _tune_section(tunes: list, out: Path) -> str:
+    if not tunes:
+        return ""
+    parts = ['<h2 id="tuning">Tuning</h2>']
+    for path, s in tunes:
+        hist = pd.read_parquet(path / "history.parquet")
+        c = s["controller"]
+        f = fig.loss_curves(hist, f"{LABELS[c]}: {s.get('loss', '')} loss", f"loss_{c}_{path.name}.png", out)
+        g = pd.DataFrame({"gain": list(s["gains_after"]), "before": [s["gains_before"][k] for k in s["gains_after"]],
+                          "after": list(s["gains_after"].values())})
+        parts.append(f"<h3>{_e(LABELS[c])} ({_e(path.name)})</h3><p>training loss {_fmt(s['loss_before'])} &rarr; "
+                     f"{_fmt(s['loss_after'])}, validation {_fmt(s.get('validation_before'))} &rarr; "
+                     f"{_fmt(s.get('validation_after'))} (best step {_e(s.get('best_step'))}), "
+                     f"{_e(s.get('variations_spent'))} variations, {_fmt(s.get('wall_s'))} s.</p>"
+                     + _img(f, f) + _table(g, f"gains_{c}_{path.name}"))
+    return "".join(parts)
+
+
+def _provenance(sweeps: list, tunes: list) -> str:
+    import jax
+    import pyarrow.parquet as pq
+
+    from .. import __version__
+
+    parts = ['<h2 id="provenance">Provenance</h2>',
+             f"<p>Report built {datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds')} with "
+             f"ehss-jax {_e(__version__)}, JAX {_e(jax.__version__)}.</p>"]
+    for path, ident in sweeps:
+        meta = json.loads(pq.read_schema(sorted(path.glob("part-*.parquet"))[0]).metadata[b"ehss"])
+        try:
+            manifest = json.loads((path / "_manifest.json").read_text())
+        except FileNotFoundError:
+            manifest = {}
+        last = manifest.get("last_run", {})
+        rows = {"dataset": str(path), "spec hash": ident["spec_hash"], "seed": meta.get("seed"),
+                "precision": meta.get("precision"), "ehss-jax": meta.get("ehss_jax"), "JAX": meta.get("jax"),
+                "devices x processes": f"{meta.get('device_count')} x {meta.get('process_count')}",
+                "rows": f"{manifest.get('rows_present', '?')} of {ident['n_rows']}",
+                "last run": f"{last.get('finished', '?')}, {last.get('wall_s', '?')} s"}
+        parts.append(f"<h3>{_e(ident['name'])}</h3><table>" + "".join(
+            f"<tr><th>{_e(k)}</th><td>{_e(v)}</td></tr>" for k, v in rows.items()) + "</table>"
+            f"<details><summary>spec text</summary><pre>{_e(ident['spec'])}</pre></details>")
+    for path, s in tunes:
+        parts.append(f"<h3>tuning {_e(path.name)}</h3><p>spec hash {_e(s.get('spec_hash'))}, "
+                     f"{_e(s.get('date'))}, ehss-jax {_e(s.get('ehss_jax'))}, JAX {_e(s.get('jax'))}, "
+                     f"{_e(s.get('mode'))} mode.</p>")
+    return "".join(parts)
+
+
+def build_report(inputs, out_dir, simulate: bool = True) -> Path:
+    """Write ``out_dir/index.html`` and its figures from sweep and tuning directories.
+
+    Args:
+        inputs: dataset and/or tuning directories.
+        out_dir: report folder (created).
+        simulate: also run Table 2 and the recorded trajectories (needs float64 enabled).
+
+    Raises:
+        ReportError: an input is missing, of another kind, or of a mismatched schema.
+    """
+    classified = [(Path(p), *classify(p)) for p in inputs]
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    sweeps = [(p, info) for p, kind, info in classified if kind == "sweep"]
+    tunes = [(p, info) for p, kind, info in classified if kind == "tune"]
+    from ..gains import read_gains_file
+
+    tuned = {}
+    for p, s in tunes:
+        if (p / "gains.json").is_file():
+            tuned.update(read_gains_file(p / "gains.json"))
+    body = [_table2_section(out, tuned, simulate), _tracking_section(out, tuned, simulate)]
+    for path, ident in sweeps:
+        df = pd.read_parquet(path)
+        name = ident["name"]
+        body += [_maps_section(name, df, ident, out), _mc_section(name, df, ident, out),
+                 _sensitivity_section(name, df, ident, out)]
+    body += [_tune_section(tunes, out), _provenance(sweeps, tunes)]
+    sections = [b for b in body if b]
+    nav = "".join(f'<a href="#{_e(i)}">{_e(t)}</a>' for i, t in (
+        ("table2", "Table 2"), ("tracking", "Tracking"), ("maps", "Maps"), ("tuning", "Tuning"),
+        ("provenance", "Provenance")) if any(f'id="{i}"' in s for s in sections))
+    page = (f"<!doctype html><html lang=en><head><meta charset=utf-8><title>EHSS robustness report</title>"
+            f"<style>{CSS}</style></head><body><h1>Electro-hydraulic servo position control: robustness report</h1>"
+            f"<nav>{nav}</nav>" + "\n".join(sections) + "</body></html>")
+    (out / "index.html").write_text(page)
+    return out / "index.html"

@@ -1,0 +1,171 @@
+"""Report figures (matplotlib, Agg backend, PNG files); each function writes one figure and returns its name."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+from matplotlib.colors import LogNorm  # noqa: E402
+
+from ..controllers import LABELS  # noqa: E402
+
+COLORS = {"pid": "#d62728", "bsc": "#1f77b4", "wfc": "#2ca02c"}
+UNITS = {}  # filled lazily from params.FIELDS
+
+
+def unit_of(param: str) -> str:
+    from ..params import FIELDS
+
+    group, _, name = param.rpartition(".")
+    spec = FIELDS.get(group, {}).get(name)
+    return spec.unit if spec else "-"
+
+
+def _save(fig, out: Path, name: str) -> str:
+    fig.savefig(out / name, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return name
+
+
+def tracking(traj: dict, scenario: str, title: str, out: Path) -> str:
+    """Reference vs position and the error, for the three controllers (the paper's Figures 2-4)."""
+    fig, (a, b) = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True)
+    first = next(iter(traj.values()))
+    a.plot(first["t"], 1e3 * first["x1d"], "k--", lw=1.2, label="reference")
+    for ctrl, tr in traj.items():
+        a.plot(tr["t"], 1e3 * tr["y"], color=COLORS[ctrl], lw=1, label=LABELS[ctrl])
+        b.plot(tr["t"], 1e3 * tr["e"], color=COLORS[ctrl], lw=1, label=LABELS[ctrl])
+    a.set_ylabel("position [mm]")
+    b.set_ylabel("error x1d - y [mm]")
+    b.set_xlabel("time [s]")
+    a.legend(loc="upper right", fontsize=8)
+    a.set_title(title)
+    for ax in (a, b):
+        ax.grid(alpha=0.3)
+    return _save(fig, out, f"tracking_{scenario}.png")
+
+
+def heatmap(df: pd.DataFrame, x: tuple, y: tuple, value: str, title: str, name: str, out: Path,
+            ratio_of: tuple | None = None) -> str:
+    """RMSE (or a ratio of two controllers' RMSEs) over a 2-D grid; diverged cells hatched in black."""
+    xp, xkind = x
+    yp, ykind = y
+    fig, ax = plt.subplots(figsize=(5.2, 4.3))
+    if ratio_of:
+        a, b = ratio_of
+        pa = df[df.controller == a].pivot_table(index=yp, columns=xp, values="rmse_mm", aggfunc="median")
+        pb = df[df.controller == b].pivot_table(index=yp, columns=xp, values="rmse_mm", aggfunc="median")
+        grid = pa / pb
+        div = None
+        label = f"RMSE({LABELS[a]}) / RMSE({LABELS[b]})"
+    else:
+        grid = df.pivot_table(index=yp, columns=xp, values="rmse_mm", aggfunc="median")
+        div = df.pivot_table(index=yp, columns=xp, values="diverged", aggfunc="max").reindex_like(grid)
+        label = "RMSE [mm]"
+    xs, ys = grid.columns.to_numpy(float), grid.index.to_numpy(float)
+    z = grid.to_numpy(float)
+    finite = z[np.isfinite(z) & (z > 0)]
+    norm = LogNorm(vmin=finite.min(), vmax=finite.max()) if finite.size and finite.max() > finite.min() else None
+    mesh = ax.pcolormesh(_edges(xs, xkind), _edges(ys, ykind), np.ma.masked_invalid(z), norm=norm,
+                         cmap="viridis", shading="flat")
+    if div is not None and div.to_numpy(bool).any():
+        d = np.where(div.to_numpy(bool), 1.0, np.nan)
+        ax.pcolormesh(_edges(xs, xkind), _edges(ys, ykind), np.ma.masked_invalid(d), cmap="Greys", vmin=0, vmax=1,
+                      shading="flat")
+        ax.plot([], [], "s", color="k", label="diverged")
+        ax.legend(loc="upper right", fontsize=8)
+    fig.colorbar(mesh, ax=ax, label=label)
+    if xkind == "logspace":
+        ax.set_xscale("log")
+    if ykind == "logspace":
+        ax.set_yscale("log")
+    ax.set_xlabel(f"{xp} [{unit_of(xp)}]")
+    ax.set_ylabel(f"{yp} [{unit_of(yp)}]")
+    ax.set_title(title, fontsize=10)
+    return _save(fig, out, name)
+
+
+def _edges(v: np.ndarray, kind: str) -> np.ndarray:
+    if len(v) == 1:
+        return np.array([v[0] * 0.9, v[0] * 1.1]) if kind == "logspace" else np.array([v[0] - 0.5, v[0] + 0.5])
+    if kind == "logspace":
+        lv = np.log(v)
+        mid = (lv[1:] + lv[:-1]) / 2
+        return np.exp(np.concatenate([[2 * lv[0] - mid[0]], mid, [2 * lv[-1] - mid[-1]]]))
+    mid = (v[1:] + v[:-1]) / 2
+    return np.concatenate([[2 * v[0] - mid[0]], mid, [2 * v[-1] - mid[-1]]])
+
+
+def cdf(df: pd.DataFrame, title: str, name: str, out: Path) -> str:
+    """Empirical CDF of RMSE per controller (diverged runs count as beyond every threshold)."""
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for ctrl, g in df.groupby("controller", sort=False):
+        r = np.sort(g["rmse_mm"].to_numpy(float))
+        r = r[np.isfinite(r)]
+        if r.size:
+            ax.step(r, np.arange(1, r.size + 1) / len(g), where="post", color=COLORS.get(ctrl), label=LABELS[ctrl])
+    ax.set_xscale("log")
+    ax.set_xlabel("RMSE [mm]")
+    ax.set_ylabel("share of variations with RMSE <= x")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=10)
+    return _save(fig, out, name)
+
+
+def yield_curve(df: pd.DataFrame, spec_mm: float, title: str, name: str, out: Path) -> str:
+    """Yield (share of variations under an RMSE threshold) against the threshold."""
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    finite = df["rmse_mm"][np.isfinite(df["rmse_mm"]) & (df["rmse_mm"] > 0)]
+    lo, hi = (finite.min(), finite.max()) if len(finite) else (1e-3, 1.0)
+    th = np.geomspace(lo, hi, 200)
+    for ctrl, g in df.groupby("controller", sort=False):
+        r = g["rmse_mm"].to_numpy(float)
+        ax.plot(th, [(np.nan_to_num(r, nan=np.inf) < t).mean() for t in th], color=COLORS.get(ctrl),
+                label=LABELS[ctrl])
+    ax.axvline(spec_mm, color="k", ls=":", lw=1, label=f"spec {spec_mm:g} mm")
+    ax.set_xscale("log")
+    ax.set_ylim(0, 1.02)
+    ax.set_xlabel("RMSE threshold [mm]")
+    ax.set_ylabel("yield")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=10)
+    return _save(fig, out, name)
+
+
+def sensitivity(corr: pd.DataFrame, title: str, name: str, out: Path) -> str:
+    """Spearman rank correlation of RMSE with each varied parameter, per controller (bars)."""
+    fig, ax = plt.subplots(figsize=(7, 0.45 * len(corr) + 1.2))
+    n = len(corr.columns)
+    y = np.arange(len(corr))
+    for i, ctrl in enumerate(corr.columns):
+        ax.barh(y + (i - (n - 1) / 2) * 0.8 / n, corr[ctrl], height=0.8 / n, color=COLORS.get(ctrl),
+                label=LABELS.get(ctrl, ctrl))
+    ax.set_yticks(y, corr.index)
+    ax.axvline(0, color="k", lw=0.8)
+    ax.set_xlim(-1, 1)
+    ax.set_xlabel("Spearman rank correlation with RMSE")
+    ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3, axis="x")
+    return _save(fig, out, name)
+
+
+def loss_curves(hist: pd.DataFrame, title: str, name: str, out: Path) -> str:
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    ax.plot(hist["step"], hist["train_loss"], label="training")
+    v = hist.dropna(subset=["val_loss"])
+    ax.plot(v["step"], v["val_loss"], "o-", label="validation")
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss [mm]")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=10)
+    return _save(fig, out, name)

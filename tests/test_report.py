@@ -1,0 +1,147 @@
+"""The HTML report: figures exist and are PNGs, links resolve, table numbers equal the data, bad inputs exit 2."""
+
+import json
+import re
+from html.parser import HTMLParser
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from ehss_jax import cli
+from ehss_jax.report import build_report
+from ehss_jax.scenarios import PAPER_TABLE2
+from ehss_jax.spec import parse_spec
+from ehss_jax.sweep import run_sweep
+from ehss_jax.tune import run_tune, tune_config
+
+SWEEP = """
+name = "small_{kind}"
+seed = 2
+precision = "float32"
+duration = 0.6
+settle = 0.2
+substeps = 4
+chunk_size = 12
+block = 4
+controllers = ["pid", "bsc", "wfc"]
+scenarios = ["s30_050"]
+{body}
+"""
+GRID = """
+[params.friction]
+Fs_ratio = 1.5
+[[maps]]
+name = "m_sigma0_Fc"
+[maps.params.friction]
+sigma0 = { logspace = [1e4, 1e8, 3] }
+Fc = { linspace = [10.0, 300.0, 4] }
+"""
+MC = """
+[sampling]
+n = 8
+[params.plant]
+m = { dist = "loguniform", low = 20.0, high = 300.0 }
+beta = { dist = "uniform", low = 3e8, high = 1.2e9 }
+"""
+
+
+class Page(HTMLParser):
+    def __init__(self):
+        super().__init__()
+        self.refs, self.cells, self._table = [], [], None
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        if tag == "img":
+            self.refs.append(a["src"])
+        if tag == "a" and not a.get("href", "#").startswith("#"):
+            self.refs.append(a["href"])
+        if tag == "table":
+            self._table = a.get("id")
+        if tag == "td" and "data-value" in a:
+            self.cells.append((self._table, a["data-col"], float(a["data-value"])))
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    d = tmp_path_factory.mktemp("rep")
+    for kind, body in (("grid", GRID), ("mc", MC)):
+        run_sweep(parse_spec(SWEEP.format(kind=kind, body=body)), d / kind, quiet=True)
+    tune_spec = parse_spec(SWEEP.format(kind="tune", body=MC).replace('["pid", "bsc", "wfc"]', '["pid"]')
+                           + '[tune]\ngains = ["kp", "ki"]\nsteps = 2\neval_every = 1\nvalidation_n = 2\n')
+    run_tune(tune_spec, tune_config(tune_spec), d / "tune", log=lambda s: None)
+    out = d / "report"
+    build_report([d / "grid", d / "mc", d / "tune"], out, simulate=True)
+    page = Page()
+    page.feed((out / "index.html").read_text())
+    return d, out, page
+
+
+def test_every_figure_is_a_png_and_every_reference_resolves(report):
+    _, out, page = report
+    pngs = sorted(out.glob("*.png"))
+    assert len(pngs) >= 5 + 3 + 2 + 2 + 1 + 1  # tracking, maps + ratios, CDF + yield, sensitivity, loss
+    for p in pngs:
+        data = p.read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 2000, p.name
+    assert page.refs
+    for ref in page.refs:
+        assert (out / ref).is_file(), ref
+    assert set(p.name for p in pngs) <= set(page.refs)  # no orphan figure either
+    text = (out / "index.html").read_text()
+    assert "http://" not in text and "https://" not in text  # self-contained
+    for section in ("Table 2 in simulation", "Tracking and error over time", "Robustness maps",
+                    "Monte Carlo: small_mc", "Sensitivity: small_mc", "Tuning", "Provenance"):
+        assert section in text, section
+
+
+def test_table_numbers_equal_the_data(report):
+    d, out, page = report
+    cells = {}
+    for table, col, v in page.cells:
+        cells.setdefault((table, col), []).append(v)
+    # Table 2: the HTML equals the Parquet written beside it, and the paper's columns equal the paper's
+    t2 = pd.read_parquet(out / "table2_default.parquet")
+    np.testing.assert_allclose(cells[("table2_default", "rmse_mm")], t2["rmse_mm"], rtol=1e-12)
+    paper = [PAPER_TABLE2.get((s, c), (np.nan,) * 5)[2] for s, c in zip(t2["scenario"], t2["controller"])]
+    np.testing.assert_allclose(cells[("table2_default", "paper_rmse_mm")], paper)
+    # Monte Carlo: medians and the worst rows against the dataset itself
+    df = pd.read_parquet(d / "mc")
+    med = [df[(df.controller == c) & ~df.diverged]["rmse_mm"].median() for c in ("pid", "bsc", "wfc")]
+    np.testing.assert_allclose(cells[("mc_summary_small_mc", "median_rmse_mm")], med, rtol=1e-12)
+    ids = cells[("worst_small_mc", "variation_id")]
+    rmse = cells[("worst_small_mc", "rmse_mm")]
+    by_id = df.set_index("variation_id")
+    for i, r in zip(ids, rmse):
+        ref = by_id.loc[int(i), "rmse_mm"]
+        assert (np.isnan(r) and np.isnan(ref)) or r == pytest.approx(ref, rel=1e-12)
+    worst_pid = df[df.controller == "pid"]["rmse_mm"].fillna(np.inf).nlargest(1).index
+    assert int(df.loc[worst_pid[0], "variation_id"]) == int(ids[0])
+
+
+def test_mismatched_or_unknown_inputs_exit_2(tmp_path, report, capsys):
+    d, _, _ = report
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "_dataset.json").write_text(json.dumps({"schema_version": 99, "name": "x"}))
+    out = tmp_path / "rep"
+    assert cli.main(["report", str(d / "grid"), str(bad), "--out", str(out)]) == 2
+    assert "schema version 99" in capsys.readouterr().err and not out.exists()
+    other = tmp_path / "other"
+    other.mkdir()
+    pd.DataFrame({"a": [1]}).to_parquet(other / "part-000000.parquet")
+    (other / "_dataset.json").write_text(json.dumps({"schema_version": 1, "name": "x"}))
+    assert cli.main(["report", str(other), "--out", str(out)]) == 2
+    assert "columns missing" in capsys.readouterr().err and not out.exists()
+    assert cli.main(["report", str(tmp_path / "nothing"), "--out", str(out)]) == 2
+    assert cli.main(["report", str(tmp_path), "--out", str(out)]) == 2
+
+
+def test_maps_per_controller_and_ratios(report):
+    _, out, _ = report
+    maps = sorted(Path(out).glob("map_small_grid_m_sigma0_Fc_*.png"))
+    assert len(maps) == 5  # three controllers and two ratio maps
+    html = (out / "index.html").read_text()
+    assert re.search(r"friction\.sigma0 x friction\.Fc", html)
