@@ -145,3 +145,28 @@ def test_maps_per_controller_and_ratios(report):
     assert len(maps) == 5  # three controllers and two ratio maps
     html = (out / "index.html").read_text()
     assert re.search(r"friction\.sigma0 x friction\.Fc", html)
+
+
+def _chromium():
+    import shutil
+
+    return shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+@pytest.mark.skipif(_chromium() is None, reason="Debian's chromium is not installed on this machine")
+def test_headless_browser_renders_the_page(report, tmp_path):
+    """The page renders offline in headless Chromium: the screenshot exists and is not blank."""
+    import subprocess
+
+    from PIL import Image
+
+    _, out, _ = report
+    shot = tmp_path / "shot.png"
+    cmd = [_chromium(), "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+           "--disable-background-networking", "--disable-component-update", "--disable-sync",
+           f"--user-data-dir={tmp_path / 'profile'}", "--window-size=1200,2400", f"--screenshot={shot}",
+           (out / "index.html").as_uri()]
+    subprocess.run(cmd, capture_output=True, timeout=120)
+    assert shot.is_file()
+    img = np.asarray(Image.open(shot).convert("L"))
+    assert img.shape[0] >= 2000 and img.std() > 10  # text, tables and figures, not an empty page

@@ -93,7 +93,8 @@ def _table(df: pd.DataFrame, table_id: str, raw_cols: tuple = ()) -> str:
             attr = f' data-col="{_e(c)}" data-value="{float(v)!r}"' if num else f' data-col="{_e(c)}"'
             cells.append(f"<td{attr}>{_fmt(v)}</td>")
         body.append("<tr>" + "".join(cells) + "</tr>")
-    return f'<table id="{_e(table_id)}"><thead><tr>{head}</tr></thead><tbody>{"".join(body)}</tbody></table>'
+    return (f'<div class="tw"><table id="{_e(table_id)}"><thead><tr>{head}</tr></thead>'
+            f'<tbody>{"".join(body)}</tbody></table></div>')
 
 
 def _img(name: str, alt: str) -> str:
@@ -106,7 +107,7 @@ table{border-collapse:collapse;font-size:.85em;margin:.6em 0}td,th{border:1px so
 text-align:right}th{background:#f3f3f3}td[data-col=controller],td[data-col=scenario]{text-align:left}
 figure{display:inline-block;margin:.5em}img{max-width:100%}figcaption{font-size:.8em;color:#555}
 .held{color:#2a7a2a}.nothold{color:#b22}pre{background:#f7f7f7;padding:.6em;overflow-x:auto;font-size:.8em}
-nav a{margin-right:1em}"""
+nav a{margin-right:1em}.tw{overflow-x:auto;max-width:100%}"""
 
 
 # --- sections ------------------------------------------------------------------------
