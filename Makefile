@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test table sweep tune bench-tune report clean
+.PHONY: install test table sweep tune bench bench-tune report clean
 
 # The venv is rebuilt when pyproject.toml changes (the stamp is older than it).
 $(STAMP): pyproject.toml
@@ -36,6 +36,10 @@ report: $(STAMP)
 	test -f results/tune/tune_wfc/gains.json || $(MAKE) tune
 	$(BIN)/ehss report results/monte_carlo results/robustness_map results/tune/tune_pid results/tune/tune_bsc \
 		results/tune/tune_wfc --out results/report
+
+# Throughput against numpy and scipy, side by side (figures appended to benchmarks/RESULTS.md).
+bench: $(STAMP)
+	$(BIN)/python benchmarks/bench.py
 
 bench-tune: $(STAMP)
 	$(BIN)/python benchmarks/tune_compare.py sweeps/tune_pid.toml
