@@ -18,7 +18,7 @@ import numpy as np
 from scipy import stats
 from scipy.stats import qmc
 
-DESIGNS = ("random", "lhs", "sobol")
+DESIGNS = ("random", "lhs", "sobol", "saltelli")
 DISTRIBUTIONS = ("uniform", "loguniform", "normal", "truncnormal", "lognormal")
 
 # required and optional arguments of each distribution
@@ -78,7 +78,34 @@ def unit_design(design: str, n: int, d: int, seed: int) -> np.ndarray:
             # balance is best for powers of two, but any n is a valid Sobol' prefix
             warnings.simplefilter("ignore", UserWarning)
             return qmc.Sobol(d, scramble=True, seed=seed).random(n)
+    if design == "saltelli":
+        if n % (d + 2):
+            raise ValueError(f"a Saltelli design has a multiple of d + 2 = {d + 2} points, got {n}")
+        return saltelli(n // (d + 2), d, seed)
     raise ValueError(design)
+
+
+def saltelli(n_base: int, d: int, seed: int) -> np.ndarray:
+    """Saltelli's design for first-order and total Sobol indices: n_base * (d + 2) points.
+
+    Rows are the blocks ``[A; B; AB_1; ...; AB_d]`` of ``n_base`` rows each, where A and B
+    are the two halves of one scrambled Sobol' sample in 2d dimensions and AB_i is A with
+    its column i taken from B.
+
+    References:
+        A. Saltelli et al., "Variance based sensitivity analysis of model output. Design and
+        estimator for the total sensitivity index", Comput. Phys. Commun. 181, 2010.
+    """
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        base = qmc.Sobol(2 * d, scramble=True, seed=seed).random(n_base)
+    A, B = base[:, :d], base[:, d:]
+    blocks = [A, B]
+    for i in range(d):
+        AB = A.copy()
+        AB[:, i] = B[:, i]
+        blocks.append(AB)
+    return np.concatenate(blocks)
 
 
 def grid_values(kind: str, arg) -> np.ndarray:

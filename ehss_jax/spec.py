@@ -439,7 +439,8 @@ def parse_spec(text: str, source: str = "spec", overrides: dict | None = None, b
         if "n" not in sampling:
             raise SpecError("sampling.n: required when a parameter has a distribution")
         _range("sampling.n", sampling["n"], 1, MAX_ROWS)
-        spec.n_samples = sampling["n"]
+        # a Saltelli design takes n base points and evaluates n * (d + 2) plants
+        spec.n_samples = sampling["n"] * (len(spec.dists) + 2 if spec.design == "saltelli" else 1)
     elif "n" in sampling:
         raise SpecError("sampling.n: no parameter has a distribution, so there is nothing to sample")
     if spec.n_rows > MAX_ROWS:

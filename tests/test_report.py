@@ -170,3 +170,19 @@ def test_headless_browser_renders_the_page(report, tmp_path):
     assert shot.is_file()
     img = np.asarray(Image.open(shot).convert("L"))
     assert img.shape[0] >= 2000 and img.std() > 10  # text, tables and figures, not an empty page
+
+
+def test_sobol_section_for_a_saltelli_sweep(tmp_path):
+    body = MC.replace("[sampling]\nn = 8", '[sampling]\ndesign = "saltelli"\nn = 8')
+    run_sweep(parse_spec(SWEEP.format(kind="sal", body=body).replace("chunk_size = 12", "chunk_size = 16")),
+              tmp_path / "sal", quiet=True)
+    out = tmp_path / "rep"
+    build_report([tmp_path / "sal"], out, simulate=False)
+    html = (out / "index.html").read_text()
+    assert "Sobol indices" in html and 'id="sobol_small_sal"' in html
+    for name in ("sobol_first_small_sal.png", "sobol_total_small_sal.png"):
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    page = Page()
+    page.feed(html)
+    st = [v for t, c, v in page.cells if t == "sobol_small_sal" and c.startswith("ST ")]
+    assert len(st) == 2 * 3 and all(np.isfinite(st))

@@ -211,3 +211,43 @@ def test_fs_ratio_and_maps():
     assert len(set(r["friction.sigma0"][a])) == 64 and set(r["plant.m"][a]) == {40.0}
     b = r["map"] == "beta_m"
     assert len(set(r["plant.beta"][b])) == 64 and set(r["friction.sigma0"][b]) == {1e4}
+
+
+def test_saltelli_design_structure():
+    from ehss_jax.sampling import saltelli
+
+    n, d = 16, 3
+    u = unit_design("saltelli", n * (d + 2), d, seed=4)
+    assert u.shape == (n * (d + 2), d)
+    np.testing.assert_array_equal(u, saltelli(n, d, 4))
+    A, B = u[:n], u[n:2 * n]
+    for i in range(d):
+        AB = u[(2 + i) * n:(3 + i) * n]
+        np.testing.assert_array_equal(AB[:, i], B[:, i])
+        np.testing.assert_array_equal(np.delete(AB, i, axis=1), np.delete(A, i, axis=1))
+    s = spec_of("""
+        [sampling]
+        design = "saltelli"
+        n = 8
+        [params.plant]
+        m = { dist = "loguniform", low = 20.0, high = 300.0 }
+        beta = { dist = "uniform", low = 3e8, high = 1e9 }
+        """)
+    assert s.n_samples == 8 * (2 + 2)
+
+
+def test_sobol_estimators_on_the_ishigami_function():
+    """First-order and total indices against the Ishigami function's analytic values."""
+    from ehss_jax.sensitivity import sobol_indices
+
+    n, d = 1 << 13, 3
+    x = -np.pi + 2 * np.pi * unit_design("saltelli", n * (d + 2), d, seed=0)
+    a, b = 7.0, 0.1
+    f = np.sin(x[:, 0]) + a * np.sin(x[:, 1]) ** 2 + b * x[:, 2] ** 4 * np.sin(x[:, 0])
+    S, ST = sobol_indices(f, d)
+    V = a**2 / 8 + b * np.pi**4 / 5 + b**2 * np.pi**8 / 18 + 0.5
+    V1 = 0.5 * (1 + b * np.pi**4 / 5) ** 2
+    V2 = a**2 / 8
+    V13 = b**2 * np.pi**8 * (1 / 18 - 1 / 50)
+    np.testing.assert_allclose(S, [V1 / V, V2 / V, 0.0], atol=0.03)
+    np.testing.assert_allclose(ST, [(V1 + V13) / V, V2 / V, V13 / V], atol=0.03)

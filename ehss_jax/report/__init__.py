@@ -261,10 +261,46 @@ def _sensitivity_section(name: str, df: pd.DataFrame, ident: dict, out: Path) ->
     corr = corr.loc[corr.abs().max(axis=1).sort_values().index]
     f = fig.sensitivity(corr, f"{name}: which parameters drive RMSE", f"sensitivity_{name}.png", out)
     table = corr.iloc[::-1].reset_index().rename(columns={"index": "parameter", **LABELS})
-    return (f'<h2 id="sens-{_e(name)}">Sensitivity: {_e(name)}</h2><p>Spearman rank correlation between each '
-            "varied parameter and RMSE (diverged runs rank worst), for any design. Variance-based (Sobol) "
-            "indices need a Saltelli-type design, which the sweep engine does not offer yet.</p>"
+    text = (f'<h2 id="sens-{_e(name)}">Sensitivity: {_e(name)}</h2><p>Spearman rank correlation between each '
+            "varied parameter and RMSE (diverged runs rank worst), for any design.</p>"
             + _img(f, f) + _table(table, f"sensitivity_{name}"))
+    return text + _sobol_part(name, df, ident, out)
+
+
+def _sobol_part(name: str, df: pd.DataFrame, ident: dict, out: Path) -> str:
+    """First-order and total Sobol indices when the sweep used a Saltelli design (no grid axes)."""
+    from ..sensitivity import sobol_indices
+
+    dists = ident.get("distributions", [])
+    if ident.get("design") != "saltelli" or not dists or any(b["axes"] for b in ident.get("grid_blocks", [])):
+        return ('<p>Variance-based (Sobol) indices: sweep with <code>design = "saltelli"</code> under '
+                "[sampling] (and no grid axes) to get them.</p>")
+    d = len(dists)
+    params = [x["param"] for x in dists]
+    sc = df["scenario"].iloc[0]
+    S, ST = {}, {}
+    for c, g in df[df.scenario == sc].groupby("controller", sort=False):
+        g = g.sort_values("sample_id")
+        r = g["rmse_mm"].to_numpy(float)
+        logr = np.log10(np.where(r > 0, r, np.nan))
+        worst = np.nanmax(logr) if np.isfinite(logr).any() else 0.0
+        f_out = np.where(np.isfinite(logr), logr, worst + 1.0)  # a diverged run: a decade beyond the worst
+        s1, st = sobol_indices(f_out, d)
+        S[c], ST[c] = dict(zip(params, s1)), dict(zip(params, st))
+    S, ST = pd.DataFrame(S), pd.DataFrame(ST)
+    order = ST.max(axis=1).sort_values().index
+    figs = [fig.sensitivity(S.loc[order], f"{name}: first-order Sobol indices of log10 RMSE, {sc}",
+                            f"sobol_first_{name}.png", out, xlabel="first-order index S_i", xlim=(-0.1, 1)),
+            fig.sensitivity(ST.loc[order], f"{name}: total Sobol indices of log10 RMSE, {sc}",
+                            f"sobol_total_{name}.png", out, xlabel="total index ST_i", xlim=(-0.1, 1))]
+    both = pd.concat({"S": S, "ST": ST}, axis=1).loc[order[::-1]]
+    both.columns = [f"{k} {LABELS.get(c, c)}" for k, c in both.columns]
+    both = both.reset_index().rename(columns={"index": "parameter"})
+    n_base = len(df[df.scenario == sc]) // max(1, df["controller"].nunique()) // (d + 2)
+    return (f"<h3>Sobol indices ({_e(sc)})</h3><p>Saltelli design with {n_base} base points; "
+            "estimators of Saltelli et al. (2010) on "
+            "log10 RMSE (a diverged run counts as a decade beyond the worst finite one).</p>"
+            + "".join(_img(x, x) for x in figs) + _table(both, f"sobol_{name}"))
 
 
 def _tune_section(tunes: list, out: Path) -> str:

@@ -139,8 +139,9 @@ def yield_curve(df: pd.DataFrame, spec_mm: float, title: str, name: str, out: Pa
     return _save(fig, out, name)
 
 
-def sensitivity(corr: pd.DataFrame, title: str, name: str, out: Path) -> str:
-    """Spearman rank correlation of RMSE with each varied parameter, per controller (bars)."""
+def sensitivity(corr: pd.DataFrame, title: str, name: str, out: Path,
+                xlabel: str = "Spearman rank correlation with RMSE", xlim=(-1, 1)) -> str:
+    """One bar per (parameter, controller): rank correlations or Sobol indices."""
     fig, ax = plt.subplots(figsize=(7, 0.45 * len(corr) + 1.2))
     n = len(corr.columns)
     y = np.arange(len(corr))
@@ -149,8 +150,8 @@ def sensitivity(corr: pd.DataFrame, title: str, name: str, out: Path) -> str:
                 label=LABELS.get(ctrl, ctrl))
     ax.set_yticks(y, corr.index)
     ax.axvline(0, color="k", lw=0.8)
-    ax.set_xlim(-1, 1)
-    ax.set_xlabel("Spearman rank correlation with RMSE")
+    ax.set_xlim(*xlim)
+    ax.set_xlabel(xlabel)
     ax.legend(fontsize=8)
     ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3, axis="x")
