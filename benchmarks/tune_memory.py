@@ -14,7 +14,6 @@ import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from ehss_jax.tune import _divisor_near, _memory, load_tune, make_batch, make_loss
 

@@ -29,7 +29,7 @@ import numpy as np
 
 from .controllers import NAMES as CONTROLLER_NAMES
 from .gains import parse_gains, read_gains_file
-from .params import (FIELDS, GAINS_TYPES, SENSOR_PRESETS, Model, ParamError, Params, Scenario, Setup, check_setup,
+from .params import (FIELDS, GAINS_TYPES, SENSOR_PRESETS, Model, ParamError, Scenario, Setup, check_setup,
                      check_value, flatten, suggest)
 from .sampling import DESIGNS, DIST_ARGS, DISTRIBUTIONS, Distribution, grid_values, unit_design
 from .scenarios import SCENARIOS

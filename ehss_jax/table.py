@@ -13,7 +13,7 @@ import pandas as pd
 from .controllers import LABELS, NAMES
 from .params import Setup, SimConfig
 from .scenarios import DESCRIPTIONS, PAPER_COLUMNS, PAPER_TABLE2, SCENARIOS
-from .simulate import broadcast_batch, simulate
+from .simulate import simulate
 
 METRIC_COLUMNS = ("ptp_mm", "mse_mm2", "rmse_mm", "me_mm", "sigma_mm", "mean_mm", "u_rms", "u_peak", "sat_frac",
                   "diverged")

@@ -31,7 +31,6 @@ import datetime
 import json
 import math
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 

@@ -244,7 +244,7 @@ def _mc_section(name: str, df: pd.DataFrame, ident: dict, out: Path) -> str:
     return (f'<h2 id="mc-{_e(name)}">Monte Carlo: {_e(name)}</h2>'
             f"<p>{len(df)} runs over {df['sample_id'].nunique()} plant variations.</p>"
             + _table(summary, f"mc_summary_{name}") + "".join(_img(f, f) for f in figs)
-            + f"<h3>The ten worst variations per controller</h3>" + _table(worst, f"worst_{name}"))
+            + "<h3>The ten worst variations per controller</h3>" + _table(worst, f"worst_{name}"))
 
 
 def _sensitivity_section(name: str, df: pd.DataFrame, ident: dict, out: Path) -> str:
