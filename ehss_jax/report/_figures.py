@@ -15,7 +15,6 @@ from matplotlib.colors import LogNorm  # noqa: E402
 from ..controllers import LABELS  # noqa: E402
 
 COLORS = {"pid": "#d62728", "bsc": "#1f77b4", "wfc": "#2ca02c"}
-UNITS = {}  # filled lazily from params.FIELDS
 
 
 def unit_of(param: str) -> str:
@@ -30,6 +29,14 @@ def _save(fig, out: Path, name: str) -> str:
     fig.savefig(out / name, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return name
+
+
+def _finish(fig, ax, title: str, out: Path, name: str) -> str:
+    """The common ending of the line plots: grid, legend, title, save."""
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=10)
+    return _save(fig, out, name)
 
 
 def tracking(traj: dict, scenario: str, title: str, out: Path) -> str:
@@ -112,10 +119,7 @@ def cdf(df: pd.DataFrame, title: str, name: str, out: Path) -> str:
     ax.set_xscale("log")
     ax.set_xlabel("RMSE [mm]")
     ax.set_ylabel("share of variations with RMSE <= x")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
-    ax.set_title(title, fontsize=10)
-    return _save(fig, out, name)
+    return _finish(fig, ax, title, out, name)
 
 
 def yield_curve(df: pd.DataFrame, spec_mm: float, title: str, name: str, out: Path) -> str:
@@ -133,10 +137,7 @@ def yield_curve(df: pd.DataFrame, spec_mm: float, title: str, name: str, out: Pa
     ax.set_ylim(0, 1.02)
     ax.set_xlabel("RMSE threshold [mm]")
     ax.set_ylabel("yield")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
-    ax.set_title(title, fontsize=10)
-    return _save(fig, out, name)
+    return _finish(fig, ax, title, out, name)
 
 
 def sensitivity(corr: pd.DataFrame, title: str, name: str, out: Path,
@@ -166,7 +167,4 @@ def loss_curves(hist: pd.DataFrame, title: str, name: str, out: Path) -> str:
     ax.set_yscale("log")
     ax.set_xlabel("step")
     ax.set_ylabel("loss [mm]")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
-    ax.set_title(title, fontsize=10)
-    return _save(fig, out, name)
+    return _finish(fig, ax, title, out, name)
