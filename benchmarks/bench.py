@@ -30,30 +30,45 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+BLOCK = int(os.environ.get("BENCH_BLOCK", "2048"))  # rows per block program
 
 
-def engine_rate(ctrl, n, precision, duration, sensors="bench"):
+def engine_rate(ctrl, n, precision, duration, sensors="bench", block=None, reps_s=1.0, shared=True):
+    """The sweep engine's path: rows in blocks of ``block`` on every local device.
+
+    The same program and placement as ``ehss sweep`` (``sweep.run_blocks``); the plant
+    masses vary by +-10 % over the rows, everything else is nominal.
+    """
     import jax
 
     import ehss_jax as E
+    from ehss_jax.simulate import broadcast_batch, specialise
+    from ehss_jax.sweep import _block_program, run_blocks
 
     setup = E.paper()
     prm = setup.params._replace(sensors=E.SENSOR_PRESETS[sensors])
     dt = np.float64 if precision == "float64" else np.float32
-    cfg = E.SimConfig(duration=duration, precision=precision)
+    cfg = specialise(E.SimConfig(duration=duration, precision=precision), prm)
     sc = E.SCENARIOS["s30_050"]._replace(settle=0.1)
     masses = np.full(n, 40.0, dtype=dt) * np.linspace(0.9, 1.1, n, dtype=dt)
     prm = prm._replace(plant=prm.plant._replace(m=masses))
-    keys = jax.random.split(jax.random.key(0), n)
-    fn = jax.jit(lambda g, p, k: E.simulate_batch(ctrl, g, p, sc, k, cfg).metrics.rmse_mm)
+    batch = (setup.gains(ctrl), prm, sc, setup.model)
+    if shared:  # as a sweep passes its fixed fields: one value for all rows
+        batch = jax.tree_util.tree_map(lambda x: np.asarray(x, dtype=dt), batch)
+    else:  # every field a column
+        batch = jax.tree_util.tree_map(np.asarray, broadcast_batch(batch, n, dt))
+    ids = np.arange(n, dtype=np.int32)
+    zeros = np.zeros(n, dtype=np.int32)
+    block = min(n, block or BLOCK)
+    one = jax.tree_util.tree_map(lambda x: x[:block] if x.ndim else x, (batch, ids, zeros))
     t0 = time.perf_counter()
-    compiled = fn.lower(setup.gains(ctrl), prm, keys).compile()
+    compiled = _block_program.lower(ctrl, cfg, *one, 0).compile()
     compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(setup.gains(ctrl), prm, keys))
+    run_blocks(ctrl, cfg, batch, ids, zeros, 0, block)  # warm-up: every device's executable
     reps, t = 0, 0.0
-    while t < 1.0 or reps < 2:
+    while t < reps_s or reps < 2:
         t0 = time.perf_counter()
-        jax.block_until_ready(compiled(setup.gains(ctrl), prm, keys))
+        run_blocks(ctrl, cfg, batch, ids, zeros, 0, block)
         t += time.perf_counter() - t0
         reps += 1
     per = t / reps
@@ -63,7 +78,7 @@ def engine_rate(ctrl, n, precision, duration, sensors="bench"):
     except Exception:
         mem = float("nan")
     return {"substeps_s": n * cfg.n_steps * cfg.substeps / per, "variations_s": n / per, "run_s": per,
-            "compile_s": compile_s, "mem": mem}
+            "compile_s": compile_s, "mem": mem, "block": block}
 
 
 # --- plain numpy baseline ------------------------------------------------------------------
@@ -199,6 +214,81 @@ def grad_vs_forward(n, duration):
     return out
 
 
+def op_rates():
+    """ns per element of single XLA elementwise ops on this machine (one fused loop, 2048 rows, all devices).
+
+    The lower bound of a substep is its operation count times these (see roofline()).
+    """
+    import jax
+    import jax.numpy as jnp
+
+    ops = {"mul-add": (lambda a: a * 1.0001 + 0.01, 40), "exp": (jnp.exp, 20),
+           "expm1": (jnp.expm1, 20), "log": (lambda a: jnp.log(jnp.abs(a) + 1.0), 20),
+           "sqrt": (lambda a: jnp.sqrt(jnp.abs(a)), 20), "divide": (lambda a: 1.0 / (a + 2.0), 20)}
+    devs = jax.local_devices()
+    B, N, out = 2048, 400, {}
+    for name, (op, k) in ops.items():
+        def run(x, op=op, k=k):
+            def body(i, x):
+                for j in range(k):
+                    x = op(x * (1.0 + 1e-3 * j)) * 0.5 + 0.1
+                return x
+            return jax.lax.fori_loop(0, N, body, x)
+        f = jax.jit(run)
+        xs = [jax.device_put(jnp.full(B, 0.3, jnp.float32), d) for d in devs for _ in range(2)]
+        jax.block_until_ready([f(x) for x in xs])
+        best = float("inf")
+        for _ in range(3):
+            t0 = time.perf_counter()
+            jax.block_until_ready([f(x) for x in xs])
+            best = min(best, time.perf_counter() - t0)
+        out[name] = best / (len(xs) * B * N * k) * 1e9
+    # the chained "* 0.5 + 0.1" and scale around each op cost about two mul-adds
+    base = out["mul-add"]
+    return {k: (v if k == "mul-add" else max(v - 2 * base, 0.0)) for k, v in out.items()}
+
+
+def roofline(rates):
+    """XLA's own count of one plant substep's operations (float32, lam = 2), times the op rates."""
+    import jax
+    import jax.numpy as jnp
+
+    import ehss_jax as E
+    from ehss_jax import plant as P
+
+    prm = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), E.paper().params)
+    c = P.coefficients(prm, prm.plant.m, jnp.asarray(1e-4, jnp.float32), lam=2.0)
+
+    def one(x):
+        return jnp.stack(P._step(tuple(x[i] for i in range(6)), 0.3, 0.0, 0.0, c))
+
+    ca = jax.jit(one).lower(jnp.full(6, 1e-3, jnp.float32)).compile().cost_analysis()
+    ca = ca[0] if isinstance(ca, list) else ca
+    flops, trans = float(ca.get("flops", 0.0)), float(ca.get("transcendentals", 0.0))
+    # per substep (lam = 2): 4 exp (Stribeck), 4 expm1 (bristles), 8 sqrt (orifices); XLA
+    # counts sqrt as a transcendental and each division as one flop
+    t_ns = flops * rates["mul-add"] + 4 * rates["exp"] + 4 * rates["expm1"] + 8 * rates["sqrt"] + \
+        8 * rates["divide"]
+    return {"flops": flops, "transcendentals": trans, "bound_ns": t_ns, "bound_substeps_s": 1e9 / t_ns}
+
+
+def memory_vs_duration(durations=(0.5, 2.0, 8.0)):
+    """XLA's temp + argument bytes of the block program at several horizons (no trajectory)."""
+    import ehss_jax as E
+    from ehss_jax.simulate import broadcast_batch, specialise
+    from ehss_jax.sweep import _block_program
+
+    setup = E.paper()
+    out = {}
+    for d in durations:
+        cfg = specialise(E.SimConfig(duration=d, precision="float32"), setup.params)
+        batch = broadcast_batch((setup.wfc, setup.params, E.SCENARIOS["s30_050"], setup.model), 1024, np.float32)
+        ids = np.arange(1024, dtype=np.int32)
+        ma = _block_program.lower("wfc", cfg, batch, ids, ids, 0).compile().memory_analysis()
+        out[d] = ma.temp_size_in_bytes + ma.argument_size_in_bytes + ma.output_size_in_bytes
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="smaller batches (a smoke run)")
@@ -210,10 +300,15 @@ def main(argv=None):
     E.enable_x64()
     dur = 0.2 if args.quick else 0.5
     batches = [1, 256, 4096] if args.quick else [1, 256, 4096, 16384, 65536]
+    from ehss_jax import _platform
+
     lines = [f"\n## Engine throughput ({datetime.date.today().isoformat()}, `python benchmarks/bench.py"
              f"{' --quick' if args.quick else ''}`)\n",
-             f"JAX {jax.__version__}, {jax.devices()[0].platform} x {len(jax.devices())}, {os.cpu_count()} cores; "
-             f"s30_050, bench sensors for the engine, {dur:g} s per variation, 1 kHz x 10 substeps.\n",
+             f"JAX {jax.__version__}, {jax.devices()[0].platform} x {len(jax.devices())} devices, {os.cpu_count()} "
+             f"cores, XLA_FLAGS `{os.environ.get('XLA_FLAGS', '')}` (added by ehss_jax: "
+             f"{' '.join(_platform.ADDED) or 'none'}); s30_050, bench sensors for the engine, {dur:g} s per "
+             f"variation, 1 kHz x 10 substeps. The engine runs as `ehss sweep` does: blocks of at most {BLOCK} rows "
+             "round-robin on the local devices, fixed fields shared by the rows, the masses varied.\n",
              "| controller | precision | batch | substeps/s | variations/s | compile s | program MiB |",
              "|---|---|---|---|---|---|---|"]
     results = {}
@@ -227,6 +322,24 @@ def main(argv=None):
                 lines.append(f"| {ctrl} | {prec} | {n} | {r['substeps_s']:.3g} | {r['variations_s']:.4g} | "
                              f"{r['compile_s']:.1f} | {r['mem'] / 2**20:.1f} |")
                 print(lines[-1], flush=True)
+    nw = 4096 if args.quick else 16384
+    cols = engine_rate("wfc", nw, "float32", dur, shared=False)
+    shared = results.get(("wfc", "float32", nw)) or engine_rate("wfc", nw, "float32", dur)
+    lines += ["", f"w/FC float32 at {nw}: {shared['substeps_s']:.3g} substeps/s with the fixed fields shared, "
+              f"{cols['substeps_s']:.3g} with every field a column of its own (the worst case: every parameter "
+              "varied), ratio {:.2f}.".format(shared["substeps_s"] / cols["substeps_s"])]
+    rates = op_rates()
+    rl = roofline(rates)
+    lines += ["", "Operation rates of XLA's elementwise code here (ns per element, float32, all devices busy): "
+              + ", ".join(f"{k} {v:.3f}" for k, v in rates.items()) + ".",
+              f"One plant substep (lam = 2) is {rl['flops']:.0f} flops and {rl['transcendentals']:.0f} "
+              f"transcendentals by XLA's cost analysis: at these rates at least {rl['bound_ns']:.1f} ns per row, "
+              f"i.e. at most {rl['bound_substeps_s']:.3g} plant substeps/s for the plant alone, before the "
+              "controller, sensors, noise and metrics of each sample."]
+    mem = memory_vs_duration((0.5, 2.0) if args.quick else (0.5, 2.0, 8.0))
+    lines += ["", "Block program memory (w/FC, 1024 rows, float32, no trajectory) by horizon: "
+              + ", ".join(f"{d:g} s: {b / 2**20:.2f} MiB" for d, b in mem.items()) + "."]
+    print("\n".join(lines[-5:]), flush=True)
     nb = 4096 if not args.quick else 256
     npr = numpy_rate(nb, dur)
     sp = scipy_rate(2, dur)

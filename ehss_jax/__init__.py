@@ -7,6 +7,8 @@ the three controllers.
 
 from importlib.metadata import PackageNotFoundError, version
 
+from . import _platform  # noqa: F401  (XLA CPU defaults: must run before JAX creates its backends)
+
 try:
     __version__ = version("ehss-jax")
 except PackageNotFoundError:  # running from a source tree without installing

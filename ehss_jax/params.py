@@ -281,6 +281,12 @@ class SimConfig(NamedTuple):
         checkpoint_every: for reverse-mode gradients, rematerialise the scan in blocks of
             this many samples (``jax.checkpoint``), so memory grows with
             n_steps/checkpoint_every + checkpoint_every instead of n_steps (0: off).
+        stribeck_exponent: compile the Stribeck exponent in as this constant instead of
+            reading ``params.friction.lam`` at run time (None). With 2.0 the curve costs one
+            exponential per velocity instead of three (``exp(-r**2)`` against
+            ``exp(-exp(lam log r))``). A run whose ``lam`` differs from it is flagged
+            diverged with NaN metrics rather than silently simulated with the wrong curve.
+            :func:`ehss_jax.simulate.specialise` sets it when every concrete ``lam`` is 2.
     """
 
     duration: float = 8.0
@@ -289,6 +295,7 @@ class SimConfig(NamedTuple):
     record_every: int = 0
     precision: str = "float64"
     checkpoint_every: int = 0
+    stribeck_exponent: float | None = None
 
     @property
     def n_steps(self) -> int:

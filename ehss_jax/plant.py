@@ -22,6 +22,9 @@ relief); square-root arguments are clipped at 0 with gradient-safe guards.
 
 from __future__ import annotations
 
+from typing import Any, NamedTuple
+
+import jax
 import jax.numpy as jnp
 
 from . import friction as fr_mod
@@ -97,6 +100,155 @@ def _valve_decay(s, tau):
     return jnp.where(pos, jnp.exp(-s / jnp.where(pos, tau, 1.0)), 0.0)
 
 
+class Coefficients(NamedTuple):
+    """Per-run constants of the substep, derived once outside the time loop.
+
+    The substep runs ``config.substeps`` times per control sample; divisions by
+    parameters and the valve's decay factors are therefore turned into products here
+    (each is a (batch,) array under vmap, computed once instead of every stage).
+    """
+
+    h: Any
+    A1: Any
+    A2: Any
+    Ps: Any
+    Pr: Any
+    kq: Any
+    Ct: Any
+    beta: Any
+    B: Any
+    V01: Any
+    V02: Any
+    vmin: Any
+    inv_m: Any
+    dec_half: Any  # exp(-h/2/tau_v), 0 for an ideal valve
+    dec_full: Any  # exp(-h/tau_v)
+    sigma0: Any
+    sigma1: Any
+    sigma2: Any
+    Fc: Any
+    dF: Any  # Fs - Fc
+    inv_vs: Any
+    lam: Any
+    inv_sigma0: Any
+    zb: Any
+    load: LoadParams
+
+
+def coefficients(prm: Params, m, h, lam=None) -> Coefficients:
+    """The substep's constants for truth parameters ``prm``, moving mass ``m`` and step ``h``.
+
+    ``lam``, when given as a Python number, replaces ``prm.friction.lam`` by a compile-time
+    constant (see ``SimConfig.stribeck_exponent``).
+    """
+    p, fr = prm.plant, prm.friction
+    dec_half = _valve_decay(0.5 * h, p.tau_v)
+    return Coefficients(
+        h=h, A1=p.A1, A2=p.A2, Ps=p.Ps, Pr=p.Pr, kq=p.kq, Ct=p.Ct, beta=p.beta, B=p.B, V01=p.V01,
+        V02=p.V02, vmin=1e-3 * jnp.minimum(p.V01, p.V02), inv_m=1.0 / m, dec_half=dec_half,
+        dec_full=_valve_decay(h, p.tau_v), sigma0=fr.sigma0, sigma1=fr.sigma1, sigma2=fr.sigma2,
+        Fc=fr.Fc, dF=fr.Fs - fr.Fc, inv_vs=1.0 / fr.vs, lam=fr.lam if lam is None else lam, inv_sigma0=1.0 / fr.sigma0,
+        zb=fr_mod.z_bound(fr), load=prm.load,
+    )
+
+
+def _friction_at(v, c: Coefficients):
+    """(a, zss) at velocity v: bristle decay rate sigma0|v|/gF [1/s] and steady state v/a [m].
+
+    ``zss = sign(v) gF / sigma0`` needs no division by a, so it is exact at v = 0.
+    """
+    r = jnp.abs(v) * c.inv_vs
+    if isinstance(c.lam, int | float) and float(c.lam).is_integer() and c.lam >= 1:
+        rl = jax.lax.integer_pow(r, int(c.lam))  # a static exponent: products, no exp/log
+    else:
+        rl = fr_mod._safe_pow(r, c.lam)
+    g = c.Fc + c.dF * jnp.exp(-rl)
+    a = c.sigma0 * jnp.abs(v) / jnp.maximum(g, 1e-12)
+    return a, jnp.sign(v) * g * c.inv_sigma0
+
+
+def _stage(y, v, P1, P2, z, a, xv, d, c: Coefficients):
+    """(dv, dP1, dP2) at one RK stage; a is the bristle rate at this stage's v."""
+    V1 = jnp.maximum(c.V01 + c.A1 * y, c.vmin)
+    V2 = jnp.maximum(c.V02 - c.A2 * y, c.vmin)
+    pos = xv >= 0
+    R1 = safe_sqrt(jnp.where(pos, c.Ps - P1, P1 - c.Pr))
+    R2 = safe_sqrt(jnp.where(pos, P2 - c.Pr, c.Ps - P2))
+    leak = c.Ct * (P1 - P2)
+    r = c.beta / (V1 * V2)  # one division for beta/V1 = r V2 and beta/V2 = r V1
+    dP1 = r * V2 * (c.kq * xv * R1 - c.A1 * v - leak)
+    dP2 = r * V1 * (-c.kq * xv * R2 + c.A2 * v + leak)
+    Ff = c.sigma0 * z + c.sigma1 * (v - a * z) + c.sigma2 * v
+    dv = (c.A1 * P1 - c.A2 * P2 - Ff - c.B * v - d) * c.inv_m
+    return dv, dP1, dP2
+
+
+def _step(s, us, t, d_extra, c: Coefficients):
+    """One substep on the state tuple ``s = (y, v, P1, P2, z, xv)``; see :func:`substep`."""
+    y0, v0, P10, P20, z0, xv0 = s
+    h = c.h
+    half = 0.5 * h
+    du = xv0 - us
+    xv_half = us + du * c.dec_half
+    xv_full = us + du * c.dec_full
+    d_0 = load_force(t, c.load) + d_extra
+    d_half = load_force(t + half, c.load) + d_extra
+    d_full = load_force(t + h, c.load) + d_extra
+
+    def z_from(e, zss):  # exact frozen-velocity update, e = expm1(-a s)
+        return z0 - e * (zss - z0)
+
+    a0, zss0 = _friction_at(v0, c)
+    k1v, k1p1, k1p2 = _stage(y0, v0, P10, P20, z0, a0, xv0, d_0, c)
+    e0 = jnp.expm1(-a0 * half)
+    y2, v2, P12, P22 = y0 + half * v0, v0 + half * k1v, P10 + half * k1p1, P20 + half * k1p2
+    z2 = z_from(e0, zss0)
+
+    a2, zss2 = _friction_at(v2, c)
+    k2v, k2p1, k2p2 = _stage(y2, v2, P12, P22, z2, a2, xv_half, d_half, c)
+    e2 = jnp.expm1(-a2 * half)
+    y3, v3, P13, P23 = y0 + half * v2, v0 + half * k2v, P10 + half * k2p1, P20 + half * k2p2
+    z3 = z_from(e2, zss2)
+
+    a3, zss3 = _friction_at(v3, c)
+    k3v, k3p1, k3p2 = _stage(y3, v3, P13, P23, z3, a3, xv_half, d_half, c)
+    e3f = jnp.expm1(-a3 * h)
+    y4, v4, P14, P24 = y0 + h * v3, v0 + h * k3v, P10 + h * k3p1, P20 + h * k3p2
+    z4 = z_from(e3f, zss3)
+
+    a4, zss4 = _friction_at(v4, c)
+    k4v, k4p1, k4p2 = _stage(y4, v4, P14, P24, z4, a4, xv_full, d_full, c)
+    e4f = jnp.expm1(-a4 * h)
+
+    h6 = h / 6.0
+    y1 = y0 + h6 * (v0 + 2.0 * v2 + 2.0 * v3 + v4)
+    v1 = v0 + h6 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
+    P11 = jnp.clip(P10 + h6 * (k1p1 + 2.0 * k2p1 + 2.0 * k3p1 + k4p1), 0.0, c.Ps)
+    P21 = jnp.clip(P20 + h6 * (k1p2 + 2.0 * k2p2 + 2.0 * k3p2 + k4p2), 0.0, c.Ps)
+    # expm1(-2x) = e (e + 2) with e = expm1(-x): the full-step updates of v0 and v2 from their
+    # half-step ones, without two more transcendentals
+    e0f = e0 * (e0 + 2.0)
+    e2f = e2 * (e2 + 2.0)
+    dz = -(e0f * (zss0 - z0) + 2.0 * e2f * (zss2 - z0) + 2.0 * e3f * (zss3 - z0) + e4f * (zss4 - z0)) / 6.0
+    z1 = jnp.clip(z0 + dz, -c.zb, c.zb)
+    return (y1, v1, P11, P21, z1, xv_full)
+
+
+def advance(x, us, t, d_extra, c: Coefficients, n: int):
+    """``n`` substeps of ``c.h`` from state array x at time t with the command us held.
+
+    The loop carries the six states as separate values, so that under vmap each is one
+    contiguous (batch,) array and no stage reads a strided column of a (batch, 6) array.
+    """
+    dtype = jnp.result_type(x)
+
+    def body(j, s):
+        return _step(s, us, t + j.astype(dtype) * c.h, d_extra, c)
+
+    s = jax.lax.fori_loop(0, n, body, tuple(x[i] for i in range(6)))
+    return jnp.stack(s)
+
+
 def substep(x, us, t, h, d_extra, prm: Params, m):
     """Advance the plant state by one fixed step h with the valve command held.
 
@@ -112,35 +264,7 @@ def substep(x, us, t, h, d_extra, prm: Params, m):
     Returns:
         state array (6,) at t + h.
     """
-    fr = prm.friction
-    q0, z0, xv0 = x[:4], x[4], x[5]
-    tau = prm.plant.tau_v
-
-    def xv_at(s):
-        return us + (xv0 - us) * _valve_decay(s, tau)
-
-    def deriv(q, z, s):
-        return mech_hyd_rhs(q, z, xv_at(s), load_force(t + s, prm.load) + d_extra, prm, m)
-
-    def z_at(v, s):
-        return fr_mod.z_advance(z0, v, fr_mod.bristle_rate(v, fr), s)
-
-    half = 0.5 * h
-    k1 = deriv(q0, z0, 0.0)
-    q2 = q0 + half * k1
-    k2 = deriv(q2, z_at(q0[1], half), half)
-    q3 = q0 + half * k2
-    k3 = deriv(q3, z_at(q2[1], half), half)
-    q4 = q0 + h * k3
-    k4 = deriv(q4, z_at(q3[1], half * 2.0), h)
-    q1 = q0 + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-
-    dz = (z_at(q0[1], h) + 2.0 * z_at(q2[1], h) + 2.0 * z_at(q3[1], h) + z_at(q4[1], h)) / 6.0 - z0
-    zb = fr_mod.z_bound(fr)
-    z1 = jnp.clip(z0 + dz, -zb, zb)
-    xv1 = xv_at(h)
-    P = jnp.clip(q1[2:4], 0.0, prm.plant.Ps)
-    return jnp.concatenate([q1[:2], P, jnp.stack([z1, xv1])])
+    return jnp.stack(_step(tuple(x[i] for i in range(6)), us, t, d_extra, coefficients(prm, m, h)))
 
 
 def initial_state(prm: Params, dtype=None):

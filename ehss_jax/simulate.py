@@ -23,6 +23,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import metrics as met
 from . import plant as plant_mod
@@ -97,6 +98,11 @@ def simulate(controller: str, gains, params: Params, scenario: Scenario, key, co
     b_rand = jnp.sqrt(1.0 - a_rand * a_rand) * params.load.rand_std
 
     x0 = plant_mod.initial_state(params, dtype)
+    lam_static = config.stribeck_exponent
+    if lam_static is not None:
+        # a run whose lam is not the compiled-in exponent must not pass for a valid one
+        x0 = jnp.where(params.friction.lam == lam_static, x0, jnp.nan)
+    coef = plant_mod.coefficients(params, m_true, jnp.asarray(h, dtype), lam=lam_static)
     cs0 = ctrl.init(gains, model, dtype)
     aux0 = jnp.zeros(6, dtype=dtype).at[_YM_PREV].set(x0[0])
     acc0 = met.init(dtype)
@@ -119,12 +125,9 @@ def simulate(controller: str, gains, params: Params, scenario: Scenario, key, co
         e = ref[0] - x[0]
         acc = met.update(acc, e, u, p.umax, (t >= scenario.settle) & ~diverged)
 
-        def sub(j, xs):
-            return plant_mod.substep(xs, us, t + j.astype(dtype) * h, h, d_rand, params, m_true)
-
         # Kept rolled: unrolling the substeps compiled 6x slower (30 s vs 5 s for a
         # gradient) for no measurable run-time gain on the CPU.
-        x_new = jax.lax.fori_loop(0, config.substeps, sub, x)
+        x_new = plant_mod.advance(x, us, t, d_rand, coef, config.substeps)
         bad = (~jnp.all(jnp.isfinite(x_new))) | (jnp.abs(x_new[0]) > p.stroke) | (~u_ok)
         bad = bad | (~jnp.all(jnp.isfinite(cs_new)))
         newly = bad & ~diverged
@@ -167,20 +170,36 @@ def simulate(controller: str, gains, params: Params, scenario: Scenario, key, co
     return Result(met.finalize(acc, aux[_DIV] > 0.5, aux[_TDIV]), traj)
 
 
+def specialise(config: SimConfig, params: Params) -> SimConfig:
+    """``config`` with the Stribeck exponent compiled in when every concrete ``lam`` is 2.
+
+    The batch entry points call this on host-side parameters before compiling. It changes
+    nothing for traced parameters, for a config that already fixes the exponent, or when
+    any ``lam`` differs from 2 (those runs keep the general ``exp(lam log r)`` power).
+    """
+    if config.stribeck_exponent is not None:
+        return config
+    lam = params.friction.lam
+    if isinstance(lam, jax.core.Tracer):
+        return config
+    vals = np.asarray(lam)
+    if vals.size and np.all(vals == 2.0):
+        return config._replace(stribeck_exponent=2.0)
+    return config
+
+
 @functools.partial(jax.jit, static_argnames=("controller", "config"))
-def simulate_jit(controller, gains, params, scenario, key, config=SimConfig(), model=None):
-    """:func:`simulate` under ``jax.jit`` (controller and config static)."""
+def _simulate_jit(controller, gains, params, scenario, key, config, model):
     return simulate(controller, gains, params, scenario, key, config, model)
 
 
-@functools.partial(jax.jit, static_argnames=("controller", "config"))
-def simulate_batch(controller, gains, params, scenario, keys, config=SimConfig(), model=None):
-    """:func:`simulate` vmapped over a leading batch axis.
+def simulate_jit(controller, gains, params, scenario, key, config=SimConfig(), model=None):
+    """:func:`simulate` under ``jax.jit`` (controller and config static; see :func:`specialise`)."""
+    return _simulate_jit(controller, gains, params, scenario, key, specialise(config, params), model)
 
-    Every leaf with a leading axis is mapped over it; scalar leaves are shared by the
-    whole batch (so a nominal ``model`` or fixed gains need not be broadcast).
-    ``keys`` must be batched.
-    """
+
+@functools.partial(jax.jit, static_argnames=("controller", "config"))
+def _simulate_batch(controller, gains, params, scenario, keys, config, model):
     model = Model() if model is None else model
     args = (gains, params, scenario, keys, model)
     axes = jax.tree_util.tree_map(lambda x: 0 if jnp.ndim(x) > 0 else None, args)
@@ -189,6 +208,16 @@ def simulate_batch(controller, gains, params, scenario, keys, config=SimConfig()
         return simulate(controller, g, pr, sc, k, config, md)
 
     return jax.vmap(one, in_axes=axes)(*args)
+
+
+def simulate_batch(controller, gains, params, scenario, keys, config=SimConfig(), model=None):
+    """:func:`simulate` vmapped over a leading batch axis, jitted.
+
+    Every leaf with a leading axis is mapped over it; scalar leaves are shared by the
+    whole batch (so a nominal ``model`` or fixed gains need not be broadcast).
+    ``keys`` must be batched. The config is passed through :func:`specialise` first.
+    """
+    return _simulate_batch(controller, gains, params, scenario, keys, specialise(config, params), model)
 
 
 def broadcast_batch(tree, n: int, dtype=None):

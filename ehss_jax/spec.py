@@ -68,7 +68,7 @@ class Spec:
     rate: float = 1000.0
     substeps: int = 10
     chunk_size: int = 4096
-    block: int = 512  # rows computed together in one vector shape (results depend on it at float rounding)
+    block: int = 1024  # rows computed together in one vector shape (results depend on it at float rounding)
     out: str | None = None
     description: str = ""
     rmse_spec_mm: float = 0.05
@@ -128,9 +128,14 @@ class Spec:
         return hashlib.sha256(json.dumps(self.identity(), sort_keys=True).encode()).hexdigest()[:16]
 
     def config(self):
-        from .params import SimConfig
+        """The runs' SimConfig; the Stribeck exponent is compiled in when no row can differ from 2."""
+        from .params import FrictionParams, SimConfig
 
-        return SimConfig(duration=self.duration, rate=self.rate, substeps=self.substeps, precision=self.precision)
+        varied = {p for _, g in self.blocks for p, _, _ in g} | {p for p, _ in self.dists}
+        lam = self.fixed.get("friction.lam", FrictionParams().lam)
+        exponent = 2.0 if "friction.lam" not in varied and lam == 2.0 else None
+        return SimConfig(duration=self.duration, rate=self.rate, substeps=self.substeps, precision=self.precision,
+                         stribeck_exponent=exponent)
 
 
 # --- parsing ---------------------------------------------------------------------
@@ -507,6 +512,22 @@ def column_names(spec: Spec) -> list[str]:
     for c in spec.controllers:
         cols += [f"{c}.{k}" for k in GAINS_TYPES[c]._fields]
     return cols
+
+
+def shared_columns(spec: Spec) -> set[str]:
+    """Parameter columns that hold one value on every row of any one controller.
+
+    Decided from the spec's structure (never from the values of a chunk), so a row is
+    computed by the same program however the rows are chunked: the sweep passes these
+    as one shared runtime scalar per block instead of a column per row.
+    """
+    varied = {p for _, g in spec.blocks for p, _, _ in g} | {p for p, _ in spec.dists}
+    if RATIO_FIELD in varied:
+        varied.add("friction.Fs")
+    for k in Scenario._fields:
+        if len({float(getattr(sc, k)) for _, sc in spec.scenarios}) > 1:
+            varied.add(f"scenario.{k}")
+    return {c for c in column_names(spec) if c not in varied and c != RATIO_FIELD}
 
 
 def plant_samples(spec: Spec) -> np.ndarray:

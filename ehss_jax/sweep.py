@@ -39,7 +39,7 @@ import pyarrow as pa
 from . import __version__, store
 from .metrics import Metrics
 from .simulate import simulate
-from .spec import SCHEMA_VERSION, Spec, column_names, plant_samples, rows, setup_from_columns
+from .spec import SCHEMA_VERSION, Spec, column_names, plant_samples, rows, setup_from_columns, shared_columns
 
 METRIC_COLUMNS = tuple(Metrics._fields)
 ID_COLUMNS = ("variation_id", "sample_id", "scenario_index", "controller", "scenario", "map")
@@ -96,7 +96,40 @@ def _block_program(controller, config, batch, sample_ids, scen_ids, seed):
         key = jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), sid), cid)
         return simulate(controller, gains, params, scenario, key, config, model).metrics
 
-    return jax.vmap(one)(batch, sample_ids, scen_ids)
+    # 0-d leaves are shared by the block: a runtime scalar, not a column in every loop fusion
+    axes = jax.tree_util.tree_map(lambda x: 0 if x.ndim else None, batch)
+    return jax.vmap(one, in_axes=(axes, 0, 0))(batch, sample_ids, scen_ids)
+
+
+def run_blocks(controller, config, batch, sample_ids, scen_ids, seed, block, devices=None) -> Metrics:
+    """Metrics (numpy) of a host-side batch of rows, computed block by block on the local devices.
+
+    Args:
+        controller: "pid", "bsc" or "wfc".
+        config: the runs' SimConfig.
+        batch: ``(gains, params, scenario, model)``; each leaf is a column with one entry per
+            row, or a 0-d array shared by every row. The row count must be a multiple of
+            ``block``.
+        sample_ids, scen_ids: int32 row identities (they seed each row's noise).
+        seed: the sweep seed.
+        block: rows per block program.
+        devices: where the blocks go (default: every local device).
+
+    Blocks go round-robin to the devices; dispatch is asynchronous, so the devices compute
+    concurrently while this loop places the next blocks.
+    """
+    devices = jax.local_devices() if devices is None else devices
+    placements = [jax.sharding.SingleDeviceSharding(d) for d in devices]
+    host = (batch, sample_ids, scen_ids)
+    n = len(sample_ids)
+    if n % block:
+        raise ValueError(f"rows ({n}) must be a multiple of block ({block})")
+    outs = []
+    for j, b0 in enumerate(range(0, n, block)):
+        part = jax.tree_util.tree_map(lambda x: x[b0:b0 + block] if x.ndim else x, host)
+        part = jax.device_put(part, placements[j % len(placements)])
+        outs.append(_block_program(controller, config, *part, seed))
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *outs)
 
 
 def check_fit(spec: Spec, n_devices: int) -> None:
@@ -175,8 +208,8 @@ def run_sweep(spec: Spec, out_dir: Path | None = None, overwrite: bool = False, 
 
     config = spec.config()
     dtype = np.float64 if spec.precision == "float64" else np.float32
-    placements = [jax.sharding.SingleDeviceSharding(d) for d in devices]
     samples = plant_samples(spec)
+    shared = shared_columns(spec)
     meta_common = {
         "schema_version": SCHEMA_VERSION, "name": spec.name, "spec_hash": spec.hash, "spec": spec.text,
         "ehss_jax": __version__, "jax": jax.__version__, "precision": spec.precision, "seed": spec.seed,
@@ -196,20 +229,13 @@ def run_sweep(spec: Spec, out_dir: Path | None = None, overwrite: bool = False, 
             params = {k: _pad(v, chunk_size) for k, v in cols.items() if k not in ID_COLUMNS}
             # the values the run actually uses (cast to the run's precision)
             used = {k: v.astype(dtype) for k, v in params.items()}
-            setup = setup_from_columns(used, c.controller)
+            setup = setup_from_columns({k: v[0] if k in shared else v for k, v in used.items()}, c.controller)
             host = ((setup.gains(c.controller), setup.params, setup.scenario, setup.model),
                     _pad(cols["sample_id"], chunk_size).astype(np.int32),
                     _pad(cols["scenario_index"], chunk_size).astype(np.int32))
             tc = time.perf_counter()
-            outs = []
-            # Blocks go round-robin to the local devices; dispatch is asynchronous, so the
-            # devices compute concurrently while this loop places the next blocks.
-            for j, b0 in enumerate(range(0, chunk_size, spec.block)):
-                part = jax.tree_util.tree_map(lambda x: x[b0:b0 + spec.block], host)
-                part = jax.device_put(part, placements[j % len(devices)])
-                outs.append(_block_program(c.controller, config, *part, spec.seed))
-            out = jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *outs)
-            metrics = {k: np.asarray(v)[:n_real] for k, v in out._asdict().items()}
+            out = run_blocks(c.controller, config, *host, spec.seed, spec.block, devices)
+            metrics = {k: v[:n_real] for k, v in out._asdict().items()}
             if c.controller not in compile_s:
                 compile_s[c.controller] = time.perf_counter() - tc  # first chunk: compile + run
             table = _arrow_table(cols, used, metrics, n_real, meta_common, c)

@@ -13,7 +13,7 @@ import pandas as pd
 from .controllers import LABELS, NAMES
 from .params import Setup, SimConfig
 from .scenarios import DESCRIPTIONS, PAPER_COLUMNS, PAPER_TABLE2, SCENARIOS
-from .simulate import simulate
+from .simulate import simulate, specialise
 
 METRIC_COLUMNS = ("ptp_mm", "mse_mm2", "rmse_mm", "me_mm", "sigma_mm", "mean_mm", "u_rms", "u_peak", "sat_frac",
                   "diverged")
@@ -45,7 +45,7 @@ def run_table(setup: Setup, config: SimConfig = SimConfig(), seed: int = 0):
     scen = jax.tree_util.tree_map(lambda *xs: np.array(xs, dtype=float), *SCENARIOS.values())
     base = jax.random.key(seed)
     keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(len(ids)))
-    run = _table_program(config)
+    run = _table_program(specialise(config, setup.params))
     t0 = time.perf_counter()
     lowered = run.lower(setup, scen, keys)
     compiled = lowered.compile()

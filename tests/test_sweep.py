@@ -3,6 +3,7 @@ sizes, devices and processes, resume after SIGKILL, Ctrl-C, refusal of a differe
 
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -177,6 +178,12 @@ def test_different_spec_is_refused_unless_overwrite(tmp_path, capsys):
     assert meta["seed"] == 6
 
 
+def _devices_env(n: int) -> dict:
+    """XLA_FLAGS of this process (ehss_jax's CPU defaults included) with n host devices."""
+    flags = re.sub(r"--xla_force_host_platform_device_count=\d+", "", os.environ.get("XLA_FLAGS", ""))
+    return {"XLA_FLAGS": f"{flags} --xla_force_host_platform_device_count={n}".strip()}
+
+
 def _ehss(*args, env=None, **kw):
     exe = Path(sys.executable).with_name("ehss")
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "ehss_jax.cli"]
@@ -229,19 +236,20 @@ def test_ctrl_c_finishes_the_chunk_and_exits_cleanly(tmp_path):
     assert manifest["complete"] is False and len(manifest["parts"]) == n_parts
 
 
-def test_two_forced_cpu_devices_equal_one(tmp_path, reference):
-    _, ref = reference
+def test_device_count_does_not_change_rows(tmp_path, reference):
+    _, ref = reference  # computed in this process, on jax.local_devices()
+    other = 1 if len(jax.local_devices()) > 1 else 2
     spec = write_spec(tmp_path, chunk=8)
     p = _ehss("sweep", str(spec), "--out", str(tmp_path / "d2"), "--quiet",
-              env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+              env=_devices_env(other))
     out, err = p.communicate(timeout=600)
     assert p.returncode == 0, err
     meta = json.loads(pq.read_schema(tmp_path / "d2" / "part-000000.parquet").metadata[b"ehss"])
-    assert meta["device_count"] == 2
+    assert meta["device_count"] == other != len(jax.local_devices())
     assert_same_rows(load(tmp_path / "d2"), ref)
     # a chunk that does not split into whole blocks is refused before anything runs
     p = _ehss("sweep", str(write_spec(tmp_path, chunk=7, name="odd.toml")), "--out", str(tmp_path / "odd"),
-              env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+              env=_devices_env(2))
     _, err = p.communicate(timeout=300)
     assert p.returncode == 2 and "multiple of 2" in err and not (tmp_path / "odd").exists()
 
@@ -276,4 +284,6 @@ def test_one_compile_per_controller_for_all_chunks(tmp_path):
     before = _block_program._cache_size()
     info = run_sweep(spec, tmp_path / "out", quiet=True)
     assert info["chunks"] == 12 and info["complete"]
-    assert _block_program._cache_size() - before == 2  # pid and bsc, each compiled once for 6 chunks
+    # pid and bsc, each compiled once per local device (a block runs on the device it was
+    # placed on) for all 6 chunks; a recompile per chunk would add 10 more per device
+    assert _block_program._cache_size() - before == 2 * len(jax.local_devices())
