@@ -215,20 +215,23 @@ def grad_vs_forward(n, duration):
 
 
 def op_rates():
-    """ns per element of single XLA elementwise ops on this machine (one fused loop, 2048 rows, all devices).
+    """ns per element of XLA's elementwise code on this machine: float32, 2048 rows, every device busy.
 
+    Each probe chains one operation k times inside a fused loop, with a scale before and a
+    multiply-add after it (3 flops); the plain multiply-add probe gives the cost of a flop.
     The lower bound of a substep is its operation count times these (see roofline()).
     """
     import jax
     import jax.numpy as jnp
 
-    ops = {"mul-add": (lambda a: a * 1.0001 + 0.01, 40), "exp": (jnp.exp, 20),
-           "expm1": (jnp.expm1, 20), "log": (lambda a: jnp.log(jnp.abs(a) + 1.0), 20),
-           "sqrt": (lambda a: jnp.sqrt(jnp.abs(a)), 20), "divide": (lambda a: 1.0 / (a + 2.0), 20)}
+    # (operation, flops in one link of the chain besides the probed operation)
+    ops = {"flop": (lambda a: a * 1.0001 + 0.01, 5), "exp": (jnp.exp, 3), "expm1": (jnp.expm1, 3),
+           "log": (lambda a: jnp.log(jnp.abs(a) + 1.0), 5), "sqrt": (lambda a: jnp.sqrt(jnp.abs(a)), 4),
+           "divide": (lambda a: 1.0 / (a + 2.0), 4)}
     devs = jax.local_devices()
-    B, N, out = 2048, 400, {}
-    for name, (op, k) in ops.items():
-        def run(x, op=op, k=k):
+    B, N, k, out = 2048, 400, 20, {}
+    for name, (op, _) in ops.items():
+        def run(x, op=op):
             def body(i, x):
                 for j in range(k):
                     x = op(x * (1.0 + 1e-3 * j)) * 0.5 + 0.1
@@ -243,9 +246,8 @@ def op_rates():
             jax.block_until_ready([f(x) for x in xs])
             best = min(best, time.perf_counter() - t0)
         out[name] = best / (len(xs) * B * N * k) * 1e9
-    # the chained "* 0.5 + 0.1" and scale around each op cost about two mul-adds
-    base = out["mul-add"]
-    return {k: (v if k == "mul-add" else max(v - 2 * base, 0.0)) for k, v in out.items()}
+    flop = out["flop"] / ops["flop"][1]
+    return {"flop": flop, **{n: max(out[n] - ops[n][1] * flop, 0.0) for n in ops if n != "flop"}}
 
 
 def roofline(rates):
@@ -265,9 +267,9 @@ def roofline(rates):
     ca = jax.jit(one).lower(jnp.full(6, 1e-3, jnp.float32)).compile().cost_analysis()
     ca = ca[0] if isinstance(ca, list) else ca
     flops, trans = float(ca.get("flops", 0.0)), float(ca.get("transcendentals", 0.0))
-    # per substep (lam = 2): 4 exp (Stribeck), 4 expm1 (bristles), 8 sqrt (orifices); XLA
-    # counts sqrt as a transcendental and each division as one flop
-    t_ns = flops * rates["mul-add"] + 4 * rates["exp"] + 4 * rates["expm1"] + 8 * rates["sqrt"] + \
+    # per substep (lam = 2): 4 exp (Stribeck), 4 expm1 (bristles), 8 sqrt (orifices), 8 divisions
+    # (4 bristle rates, 4 volume products); XLA counts sqrt as a transcendental, a division as a flop
+    t_ns = (flops - 8) * rates["flop"] + 4 * rates["exp"] + 4 * rates["expm1"] + 8 * rates["sqrt"] + \
         8 * rates["divide"]
     return {"flops": flops, "transcendentals": trans, "bound_ns": t_ns, "bound_substeps_s": 1e9 / t_ns}
 
@@ -333,9 +335,9 @@ def main(argv=None):
     lines += ["", "Operation rates of XLA's elementwise code here (ns per element, float32, all devices busy): "
               + ", ".join(f"{k} {v:.3f}" for k, v in rates.items()) + ".",
               f"One plant substep (lam = 2) is {rl['flops']:.0f} flops and {rl['transcendentals']:.0f} "
-              f"transcendentals by XLA's cost analysis: at these rates at least {rl['bound_ns']:.1f} ns per row, "
-              f"i.e. at most {rl['bound_substeps_s']:.3g} plant substeps/s for the plant alone, before the "
-              "controller, sensors, noise and metrics of each sample."]
+              f"transcendentals by XLA's cost analysis (its flops count every select, clamp and compare): at these "
+              f"rates about {rl['bound_ns']:.1f} ns per row, i.e. about {rl['bound_substeps_s']:.3g} plant substeps/s "
+              "for the plant alone, before the controller, sensors, noise and metrics of each sample."]
     mem = memory_vs_duration((0.5, 2.0) if args.quick else (0.5, 2.0, 8.0))
     lines += ["", "Block program memory (w/FC, 1024 rows, float32, no trajectory) by horizon: "
               + ", ".join(f"{d:g} s: {b / 2**20:.2f} MiB" for d, b in mem.items()) + "."]

@@ -33,10 +33,22 @@ from .params import LoadParams, Params, PlantParams
 TWO_PI = 2.0 * jnp.pi
 
 
+@jax.custom_jvp
 def safe_sqrt(x):
-    """sqrt(max(x, 0)) whose gradient is finite everywhere (0 at and below 0)."""
+    """sqrt(max(x, 0)) whose derivative is finite everywhere (0 at and below 0).
+
+    A custom JVP rather than the double-``where`` guard: the forward pass is one max and
+    one root (the guard's compare and two selects ran 8 times per substep).
+    """
+    return jnp.sqrt(jnp.maximum(x, 0.0))
+
+
+@safe_sqrt.defjvp
+def _safe_sqrt_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    r = safe_sqrt(x)
     pos = x > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+    return r, jnp.where(pos, 0.5 / jnp.where(pos, r, 1.0), 0.0) * dx
 
 
 def valve_roots(P1, P2, sign_pos, p: PlantParams):

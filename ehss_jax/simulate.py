@@ -7,7 +7,7 @@ over any leading batch of its array inputs (gains, parameters, scenarios, keys,
 model) and differentiates with respect to the gains.
 
 Per sample k (t = k/rate):
-    1. draw noise from ``fold_in(key, k)``; measure (quantise, noise, velocity filter);
+    1. draw four normals from (key, k) (:mod:`ehss_jax.noise`); measure (quantise, noise, velocity filter);
     2. reference and its derivatives at t; controller step -> command u_k;
     3. applied command u_k, or u_{k-1} with the one-sample delay; saturate;
     4. accumulate metrics of e = x1d(t) - y(t) once t >= settle;
@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import metrics as met
+from . import noise as noise_mod
 from . import plant as plant_mod
 from . import sensors as sens
 from .controllers import CONTROLLERS
@@ -74,7 +75,7 @@ def simulate(controller: str, gains, params: Params, scenario: Scenario, key, co
         gains: the controller's gains pytree (PIDGains, BSCGains or WFCGains).
         params: truth plant, friction, load and sensors.
         scenario: reference and plant change.
-        key: a ``jax.random`` key; noise at sample k comes from ``fold_in(key, k)``.
+        key: a ``jax.random`` key (threefry); the noise of sample k is a function of (key, k).
         config: static settings (horizon, rate, substeps, recording, precision).
         model: the controller's nominal model; defaults to the ``paper`` set.
 
@@ -108,11 +109,15 @@ def simulate(controller: str, gains, params: Params, scenario: Scenario, key, co
     acc0 = met.init(dtype)
 
     def body(carry, k):
-        x, cs, aux, acc = carry
+        x, cs, aux, acc, noise32 = carry
         diverged = aux[_DIV] > 0.5
         t = k.astype(dtype) * T
         # Drawn in float32 whatever the precision, so float32 and float64 runs see the same noise.
-        noise = jax.random.normal(jax.random.fold_in(key, k), (4,), jnp.float32).astype(dtype)
+        noise = tuple(w.astype(dtype) for w in noise32)
+        # The next sample's noise, computed here and carried: a value that crosses the loop is
+        # stored once, whereas XLA fuses the 20 integer rounds into every consumer of the
+        # normals (9 copies of them, 2x slower closed loop, when drawn and used in one step).
+        noise32_next = noise_mod.normals4(key, k + 1)
         meas, ym, vf = sens.measure(x, aux[_YM_PREV], aux[_VF], noise, s, T)
         ref = reference(t, scenario)
         cs_new, u = ctrl.step(cs, meas, ref, gains, model, T)
@@ -140,9 +145,9 @@ def simulate(controller: str, gains, params: Params, scenario: Scenario, key, co
         rec = None
         if config.record_every:
             rec = jnp.stack([t, ref[0], x[0], e, u, us, x[1], x[2], x[3], x[4], x[5], meas[1]])
-        return (x_next, cs_next, aux_next, acc), rec
+        return (x_next, cs_next, aux_next, acc, noise32_next), rec
 
-    carry0 = (x0, cs0, aux0, acc0)
+    carry0 = (x0, cs0, aux0, acc0, noise_mod.normals4(key, 0))
     steps = jnp.arange(n_steps, dtype=jnp.int32)
     R = config.record_every
     if R:
@@ -166,7 +171,7 @@ def simulate(controller: str, gains, params: Params, scenario: Scenario, key, co
         carry, traj = jax.lax.scan(segment, carry0, steps.reshape(n_steps // K, K))
     else:
         carry, traj = jax.lax.scan(body, carry0, steps)
-    _, _, aux, acc = carry
+    _, _, aux, acc, _ = carry
     return Result(met.finalize(acc, aux[_DIV] > 0.5, aux[_TDIV]), traj)
 
 

@@ -68,7 +68,7 @@ class Spec:
     rate: float = 1000.0
     substeps: int = 10
     chunk_size: int = 4096
-    block: int = 1024  # rows computed together in one vector shape (results depend on it at float rounding)
+    block: int = 2048  # rows computed together in one vector shape (results depend on it at float rounding)
     out: str | None = None
     description: str = ""
     rmse_spec_mm: float = 0.05

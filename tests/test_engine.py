@@ -167,9 +167,12 @@ def test_clean_sensors_are_ideal():
     res = E.simulate_jit("pid", SETUP.pid, prm, SCEN, KEY, SHORT._replace(record_every=1))
     tr = np.asarray(res.trajectory)
     np.testing.assert_array_equal(tr[:, TRAJ_FIELDS.index("x2_meas")], tr[:, TRAJ_FIELDS.index("v")])
-    # no delay: the applied command is this sample's command (within the saturation)
-    np.testing.assert_array_equal(tr[:, TRAJ_FIELDS.index("u_applied")],
-                                  np.clip(tr[:, TRAJ_FIELDS.index("u")], -10, 10))
+    # no delay: the applied command is this sample's command (within the saturation). XLA may
+    # evaluate the command once per consumer fusion, so the two columns can differ in the last
+    # bit; the previous sample's command (a delay) would differ by about 1e-2 relative.
+    u = tr[:, TRAJ_FIELDS.index("u")]
+    np.testing.assert_allclose(tr[:, TRAJ_FIELDS.index("u_applied")], np.clip(u, -10, 10), rtol=1e-13, atol=0)
+    assert np.max(np.abs(np.diff(u))) > 1e-3  # the check above would catch a one-sample shift
 
 
 def test_divergence_is_flagged_not_fatal():
