@@ -311,7 +311,7 @@ def main(argv=None):
              f"{' '.join(_platform.ADDED) or 'none'}); s30_050, bench sensors for the engine, {dur:g} s per "
              f"variation, 1 kHz x 10 substeps. The engine runs as `ehss sweep` does: blocks of at most {BLOCK} rows "
              "round-robin on the local devices, fixed fields shared by the rows, the masses varied.\n",
-             "| controller | precision | batch | substeps/s | variations/s | compile s | program MiB |",
+             "| controller | precision | batch | substeps/s | variations/s | compile s | block program MiB |",
              "|---|---|---|---|---|---|---|"]
     results = {}
     for ctrl in ("pid", "bsc", "wfc") if not os.environ.get("BENCH_SKIP_ENGINE") else ():
@@ -321,8 +321,10 @@ def main(argv=None):
                     continue
                 r = engine_rate(ctrl, n, prec, dur)
                 results[(ctrl, prec, n)] = r
+                # a block program already compiled in this process (the same block shape) is cached
+                comp = f"{r['compile_s']:.1f}" if r["compile_s"] >= 0.05 else "cached"
                 lines.append(f"| {ctrl} | {prec} | {n} | {r['substeps_s']:.3g} | {r['variations_s']:.4g} | "
-                             f"{r['compile_s']:.1f} | {r['mem'] / 2**20:.1f} |")
+                             f"{comp} | {r['mem'] / 2**20:.1f} |")
                 print(lines[-1], flush=True)
     nw = 4096 if args.quick else 16384
     cols = engine_rate("wfc", nw, "float32", dur, shared=False)

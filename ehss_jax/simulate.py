@@ -147,30 +147,38 @@ def simulate(controller: str, gains, params: Params, scenario: Scenario, key, co
             rec = jnp.stack([t, ref[0], x[0], e, u, us, x[1], x[2], x[3], x[4], x[5], meas[1]])
         return (x_next, cs_next, aux_next, acc, noise32_next), rec
 
-    carry0 = (x0, cs0, aux0, acc0, noise_mod.normals4(key, 0))
-    steps = jnp.arange(n_steps, dtype=jnp.int32)
+    carry0 = ((x0, cs0, aux0, acc0, noise_mod.normals4(key, 0)), jnp.int32(0))
+
+    # The sample counter is carried rather than scanned over, so nothing in the program grows
+    # with the horizon when no trajectory is recorded (an arange of n_steps would).
+    def step(carry, _):
+        inner, k = carry
+        inner, rec = body(inner, k)
+        return (inner, k + 1), rec
+
     R = config.record_every
     if R:
         if n_steps % R:
             raise ValueError(f"record_every = {R} must divide the number of samples {n_steps}")
 
-        def block(carry, ks):
-            carry, recs = jax.lax.scan(body, carry, ks)
+        def block(carry, _):
+            carry, recs = jax.lax.scan(step, carry, None, length=R)
             return carry, recs[0]
 
-        carry, traj = jax.lax.scan(block, carry0, steps.reshape(n_steps // R, R))
+        carry, traj = jax.lax.scan(block, carry0, None, length=n_steps // R)
     elif config.checkpoint_every:
         K = config.checkpoint_every
         if n_steps % K:
             raise ValueError(f"checkpoint_every = {K} must divide the number of samples {n_steps}")
 
         @jax.checkpoint
-        def segment(carry, ks):
-            return jax.lax.scan(body, carry, ks)[0], None
+        def segment(carry, _):
+            return jax.lax.scan(step, carry, None, length=K)[0], None
 
-        carry, traj = jax.lax.scan(segment, carry0, steps.reshape(n_steps // K, K))
+        carry, traj = jax.lax.scan(segment, carry0, None, length=n_steps // K)
     else:
-        carry, traj = jax.lax.scan(body, carry0, steps)
+        carry, traj = jax.lax.scan(step, carry0, None, length=n_steps)
+    carry = carry[0]
     _, _, aux, acc, _ = carry
     return Result(met.finalize(acc, aux[_DIV] > 0.5, aux[_TDIV]), traj)
 
