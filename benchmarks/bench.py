@@ -214,6 +214,42 @@ def grad_vs_forward(n, duration):
     return out
 
 
+def tune_step_ratio(ctrl, mode="forward", reps=2):
+    """One step of `ehss tune` (sweeps/tune_<ctrl>.toml, its training batch, loss and optimiser)
+    against the forward loss on the same batch: seconds each, and XLA's memory figures."""
+    import jax
+    import jax.numpy as jnp
+
+    from ehss_jax import tune as T
+
+    spec, cfg = T.load_tune(ROOT / "sweeps" / f"tune_{ctrl}.toml")
+    if mode != cfg.mode:
+        spec.tune = {**spec.tune, "mode": mode}
+        cfg = T.tune_config(spec)
+    config = spec.config()._replace(checkpoint_every=cfg.checkpoint_every if cfg.mode == "reverse" else 0)
+    dtype = np.float64 if spec.precision == "float64" else np.float32
+    train = T.make_batch(spec, spec.seed, spec.n_samples)
+    loss = T.make_loss(spec, cfg, config)
+    opt, _ = T.make_optimizer(cfg)
+    step = T.make_step(loss, cfg, opt)
+    phi = jnp.log(jnp.array([cfg.init[n] for n in cfg.gains], dtype=dtype))
+    state = opt.init(phi)
+    out = {"gains": len(cfg.gains), "rows": len(train[1]), "mode": cfg.mode, "precision": spec.precision,
+           "duration": spec.duration}
+    for name, fn, args in (("forward", loss, (phi, train)), ("step", step, (phi, state, train))):
+        c = jax.jit(fn).lower(*args).compile()
+        jax.block_until_ready(c(*args))
+        best = float("inf")
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            jax.block_until_ready(c(*args))
+            best = min(best, time.perf_counter() - t0)
+        ma = c.memory_analysis()
+        out[name] = best
+        out[name + "_mem"] = ma.temp_size_in_bytes + ma.argument_size_in_bytes
+    return out
+
+
 def op_rates():
     """ns per element of XLA's elementwise code on this machine: float32, 2048 rows, every device busy.
 
@@ -337,9 +373,11 @@ def main(argv=None):
     lines += ["", "Operation rates of XLA's elementwise code here (ns per element, float32, all devices busy): "
               + ", ".join(f"{k} {v:.3f}" for k, v in rates.items()) + ".",
               f"One plant substep (lam = 2) is {rl['flops']:.0f} flops and {rl['transcendentals']:.0f} "
-              f"transcendentals by XLA's cost analysis (its flops count every select, clamp and compare): at these "
-              f"rates about {rl['bound_ns']:.1f} ns per row, i.e. about {rl['bound_substeps_s']:.3g} plant substeps/s "
-              "for the plant alone, before the controller, sensors, noise and metrics of each sample."]
+              f"transcendentals by XLA's cost analysis (its flops count every select, clamp and compare): its "
+              f"arithmetic alone, at these in-register rates, takes about {rl['bound_ns']:.1f} ns per row "
+              f"({rl['bound_substeps_s']:.3g} substeps/s). XLA runs it as 32 loop fusions that recompute shared "
+              "cheap terms and read about 400 operands per row from cache between them; RESULTS.md shows that "
+              "halving the operations did not change the time."]
     mem = memory_vs_duration((0.5, 2.0) if args.quick else (0.5, 2.0, 8.0))
     lines += ["", "Block program memory (w/FC, 1024 rows, float32, no trajectory) by horizon: "
               + ", ".join(f"{d:g} s: {b / 2**20:.2f} MiB" for d, b in mem.items()) + "."]
@@ -359,8 +397,19 @@ def main(argv=None):
               f"{e_clean1['substeps_s'] / sp['substeps_s']:.1f} (engine at batch 1) |"]
     gv = grad_vs_forward(nb, dur)
     (tf, mf), (tg, mg) = gv["forward"], gv["gradient (jacfwd, 3 gains)"]
-    lines += ["", f"Tuning step on {nb} PID runs, float32: forward {tf:.2f} s ({mf / 2**20:.1f} MiB), gradient "
-              f"{tg:.2f} s ({mg / 2**20:.1f} MiB): {tg / tf:.1f} x the forward pass.", ""]
+    lines += ["", f"Gradient of the mean RMSE of {nb} PID runs, float32: forward {tf:.2f} s ({mf / 2**20:.1f} MiB), "
+              f"gradient {tg:.2f} s ({mg / 2**20:.1f} MiB): {tg / tf:.1f} x the forward pass.", "",
+              "One `ehss tune` step (its spec's training batch, loss, clipping and Adam) against the forward loss "
+              "on the same batch:", "",
+              "| controller | tuned gains | gradient mode | rows x horizon | forward s | step s | step / forward | "
+              "step MiB |", "|---|---|---|---|---|---|---|---|"]
+    for ctrl, mode in (("pid", "forward"), ("bsc", "forward"), ("wfc", "forward"), ("wfc", "reverse")):
+        r = tune_step_ratio(ctrl, mode)
+        lines.append(f"| {ctrl} | {r['gains']} | {r['mode']} | {r['rows']} x {r['duration']:g} s ({r['precision']}) | "
+                     f"{r['forward']:.3f} | {r['step']:.3f} | {r['step'] / r['forward']:.1f} | "
+                     f"{r['step_mem'] / 2**20:.1f} |")
+        print(lines[-1], flush=True)
+    lines.append("")
     text = "\n".join(lines)
     print(text)
     with open(ROOT / "benchmarks" / "RESULTS.md", "a") as f:
