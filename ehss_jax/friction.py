@@ -72,3 +72,13 @@ def z_advance(z0, v, a, h):
     step when a h is small.
     """
     return z0 + h * phi1(-a * h) * (v - a * z0)
+
+
+def z_relax(z0, zss, e):
+    """Frozen-velocity bristle state after a time s: ``z0 - e (zss - z0)``, ``e = expm1(-a s)``.
+
+    The same exact solution as :func:`z_advance`, written with the steady state
+    ``zss = v/a = sign(v) gF/sigma0`` instead of ``v`` and ``a``: no division by a, so it
+    is exact at v = 0, and the plant derives the full step's ``e`` from the half step's.
+    """
+    return z0 - e * (zss - z0)

@@ -9,7 +9,7 @@ are advanced by their exact solutions instead of by RK4 stages:
   (zero-order hold), so ``xv(s) = us + (xv0 - us) exp(-s/tau_v)`` is exact at every
   stage time s, including tau_v -> 0;
 * the bristle state ``z`` at stage i is the exact frozen-velocity solution
-  (:func:`friction.z_advance`) driven by the velocity that RK4 uses as stage i's
+  (:func:`friction.z_relax`) driven by the velocity that RK4 uses as stage i's
   position increment, so the scheme equals RK4 when the bristle dynamics are slow
   and stays stable (z tends to its steady state) when sigma0|v|/gF times the step
   is large. The end-of-step z is the RK4-weighted mean of the four stage
@@ -207,8 +207,8 @@ def _step(s, us, t, d_extra, c: Coefficients):
     d_half = load_force(t + half, c.load) + d_extra
     d_full = load_force(t + h, c.load) + d_extra
 
-    def z_from(e, zss):  # exact frozen-velocity update, e = expm1(-a s)
-        return z0 - e * (zss - z0)
+    def z_from(e, zss):
+        return fr_mod.z_relax(z0, zss, e)
 
     a0, zss0 = _friction_at(v0, c)
     k1v, k1p1, k1p2 = _stage(y0, v0, P10, P20, z0, a0, xv0, d_0, c)

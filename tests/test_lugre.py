@@ -167,6 +167,37 @@ def _run_history(z0, v, h, fr):
 
 
 @pytest.mark.parametrize("fr", [FR, FR_STIFF], ids=["table1", "sigma0=1e8"])
+@pytest.mark.parametrize("lam", [None, 2.0], ids=["lam traced", "lam compiled in"])
+def test_plant_bristle_pieces_are_the_exact_frozen_velocity_solution(fr, lam):
+    """The plant's in-loop rate, steady state and relaxation (plant._friction_at, friction.z_relax)
+    against numpy: a = sigma0 |v| / g(v) and z(s) = v/a + (z0 - v/a) exp(-a s), a s up to ~1e9."""
+    from ehss_jax import plant as pm
+    from ehss_jax.params import Params
+
+    rng = np.random.default_rng(7)
+    n = 4000
+    v = 10.0 ** rng.uniform(-9, 0, n) * rng.choice([-1.0, 1.0], n)
+    v[:50] = 0.0
+    s = 10.0 ** rng.uniform(-7, -2, n)
+    zb = max(fr.Fs, fr.Fc) / fr.sigma0
+    z0 = rng.uniform(-zb, zb, n)
+    c = pm.coefficients(Params(friction=fr), 1.0, 1e-4, lam=lam)
+    a, zss = (np.asarray(x) for x in pm._friction_at(jnp.asarray(v), c))
+    z = np.asarray(fm.z_relax(jnp.asarray(z0), jnp.asarray(zss), jnp.expm1(-jnp.asarray(a) * jnp.asarray(s))))
+
+    g = g_np(v, Fc=fr.Fc, Fs=fr.Fs, vs=fr.vs, lam=fr.lam)
+    a_ref = fr.sigma0 * np.abs(v) / g
+    np.testing.assert_allclose(a, a_ref, rtol=1e-13, atol=0)
+    moving = v != 0
+    np.testing.assert_allclose(zss[moving], v[moving] / a_ref[moving], rtol=1e-13, atol=0)
+    assert np.all(zss[~moving] == 0.0)
+    zss_ref = np.where(moving, v / np.where(moving, a_ref, 1.0), 0.0)
+    z_ref = zss_ref + (z0 - zss_ref) * np.exp(-a_ref * s)
+    np.testing.assert_allclose(z, z_ref, rtol=0, atol=1e-12 * zb)
+    assert np.all(z[~moving] == z0[~moving])  # no motion, no relaxation
+
+
+@pytest.mark.parametrize("fr", [FR, FR_STIFF], ids=["table1", "sigma0=1e8"])
 def test_bristle_bound_random_histories(fr):
     rng = np.random.default_rng(12345)
     n_hist, n_steps = 64, 3000
