@@ -370,14 +370,14 @@ def main(argv=None):
               "varied), ratio {:.2f}.".format(shared["substeps_s"] / cols["substeps_s"])]
     rates = op_rates()
     rl = roofline(rates)
-    lines += ["", "Operation rates of XLA's elementwise code here (ns per element, float32, all devices busy): "
-              + ", ".join(f"{k} {v:.3f}" for k, v in rates.items()) + ".",
+    lines += ["", "Operation probes of XLA's elementwise code here (ns per element, float32, all devices busy; each "
+              "probe is a dependent chain of one operation, so these are upper bounds on the cost of an operation "
+              "in a fused loop): " + ", ".join(f"{k} {v:.3f}" for k, v in rates.items()) + ".",
               f"One plant substep (lam = 2) is {rl['flops']:.0f} flops and {rl['transcendentals']:.0f} "
-              f"transcendentals by XLA's cost analysis (its flops count every select, clamp and compare): its "
-              f"arithmetic alone, at these in-register rates, takes about {rl['bound_ns']:.1f} ns per row "
-              f"({rl['bound_substeps_s']:.3g} substeps/s). XLA runs it as 32 loop fusions that recompute shared "
-              "cheap terms and read about 400 operands per row from cache between them; RESULTS.md shows that "
-              "halving the operations did not change the time."]
+              "transcendentals by XLA's cost analysis (its flops count every select, clamp and compare; a "
+              f"multiply-add is two); priced at the probes, {rl['bound_ns']:.1f} ns per row. XLA runs it as 32 loop "
+              "fusions that recompute shared cheap terms; RESULTS.md shows that halving the operations did not "
+              "change the time."]
     mem = memory_vs_duration((0.5, 2.0) if args.quick else (0.5, 2.0, 8.0))
     lines += ["", "Block program memory (w/FC, 1024 rows, float32, no trajectory) by horizon: "
               + ", ".join(f"{d:g} s: {b / 2**20:.2f} MiB" for d, b in mem.items()) + "."]
