@@ -261,3 +261,44 @@ def test_grad_of_rmse_wrt_gains_is_finite(ctrl):
     leaves = jax.tree_util.tree_leaves(g)
     assert all(np.isfinite(np.asarray(x)).all() for x in leaves)
     assert any(np.asarray(x) != 0 for x in leaves), "the loop should depend on the gains"
+
+
+# --- the compiled-in Stribeck exponent ----------------------------------------------------
+
+
+def test_specialise_compiles_in_lam_only_when_every_concrete_value_is_two():
+    from ehss_jax.simulate import specialise
+
+    fr = SETUP.params.friction
+    assert specialise(SHORT, SETUP.params).stribeck_exponent == 2.0
+    mixed = SETUP.params._replace(friction=fr._replace(lam=np.array([2.0, 1.5])))
+    assert specialise(SHORT, mixed).stribeck_exponent is None
+    seen = []
+    jax.jit(lambda p: seen.append(specialise(SHORT, p).stribeck_exponent) or 0.0)(SETUP.params)
+    assert seen == [None]  # traced values are never assumed
+
+
+def test_compiled_in_exponent_gives_the_general_curve_and_flags_a_mismatch():
+    lam = np.array([2.0, 2.0, 1.5])
+    prm = SETUP.params._replace(friction=SETUP.params.friction._replace(lam=lam),
+                                plant=SETUP.params.plant._replace(m=np.array([40.0, 80.0, 40.0])))
+    keys = jax.random.split(KEY, 3)
+    general = metrics_dict(E.simulate_batch("wfc", SETUP.wfc, prm, SCEN, keys, SHORT).metrics)
+    fixed = metrics_dict(E.simulate_batch("wfc", SETUP.wfc, prm, SCEN, keys,
+                                          SHORT._replace(stribeck_exponent=2.0)).metrics)
+    assert not general["diverged"].any()
+    # exp(-r**2) against exp(-exp(2 log r)): the same curve up to rounding
+    np.testing.assert_allclose(fixed["rmse_mm"][:2], general["rmse_mm"][:2], rtol=1e-6)
+    # a row whose lam is not the compiled-in exponent is not silently run with the wrong curve
+    assert fixed["diverged"][2] and np.isnan(fixed["rmse_mm"][2]) and not fixed["diverged"][:2].any()
+
+
+def test_spec_config_compiles_in_lam_only_when_no_row_can_differ():
+    from ehss_jax.spec import parse_spec
+
+    base = 'name = "x"\nduration = 1.0\nsettle = 0.5\nscenarios = ["s30_050"]\n'
+    assert parse_spec(base).config().stribeck_exponent == 2.0
+    assert parse_spec(base + "[params.friction]\nlam = 1.5\n").config().stribeck_exponent is None
+    assert parse_spec(base + "[params.friction]\nlam = { values = [1.5, 2.0] }\n").config().stribeck_exponent is None
+    assert parse_spec(base + "[sampling]\nn = 4\n[params.friction]\nlam = { dist = \"uniform\", low = 1.5, high = 2.5 }\n"
+                      ).config().stribeck_exponent is None
