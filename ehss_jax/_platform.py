@@ -7,9 +7,9 @@ the user has not set it (in ``XLA_FLAGS``) and ``EHSS_JAX_PLATFORM_DEFAULTS`` is
   each large loop fusion of one program across the cores, which costs a
   synchronisation per fusion: the plant substep has about 30 of them. Whole blocks
   of rows on separate devices keep every core busy without those waits (the sweep
-  engine places blocks round-robin on the local devices): 2.0x on 2 cores.
+  engine places blocks round-robin on the local devices): 2.0x on 2 cores (plant loop).
 * 512-bit vectors where the CPU has AVX-512 (``--xla_cpu_prefer_vector_width=512``;
-  XLA's default is 256): the loop is bound by arithmetic, 1.2-1.5x.
+  XLA's default is 256): 1.6x on the plant loop, 1.3x on the closed loop.
 
 Once JAX's backends exist these flags are read no more, so importing ehss_jax after
 the first JAX computation changes nothing.
