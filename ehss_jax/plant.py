@@ -59,52 +59,10 @@ def valve_roots(P1, P2, sign_pos, p: PlantParams):
     return R1, R2
 
 
-def chamber_volumes(y, p: PlantParams):
-    """(V1, V2) [m^3], bounded away from zero so a run that left the stroke stays finite."""
-    vmin = 1e-3 * jnp.minimum(p.V01, p.V02)
-    return jnp.maximum(p.V01 + p.A1 * y, vmin), jnp.maximum(p.V02 - p.A2 * y, vmin)
-
-
 def load_force(t, load: LoadParams):
     """Deterministic part of the external load d(t) [N] (the random part is added by the loop)."""
     step = jnp.where(t >= load.step_time, load.step_amp, 0.0)
     return load.d0 + step + load.sin_amp * jnp.sin(TWO_PI * load.sin_freq * t + load.sin_phase)
-
-
-def mech_hyd_rhs(q, z, xv, d, prm: Params, m):
-    """d/dt of ``q = [y, v, P1, P2]`` for given bristle state z, spool xv and load d.
-
-    Args:
-        q: array (4,) [m, m/s, Pa, Pa].
-        z: bristle deflection [m].
-        xv: spool position [V].
-        d: external load force [N].
-        prm: truth parameters.
-        m: moving mass actually present [kg] (may differ from prm.plant.m).
-
-    Returns:
-        array (4,) of derivatives.
-    """
-    p = prm.plant
-    y, v, P1, P2 = q[0], q[1], q[2], q[3]
-    V1, V2 = chamber_volumes(y, p)
-    R1, R2 = valve_roots(P1, P2, xv >= 0, p)
-    Q1 = p.kq * xv * R1
-    Q2 = p.kq * xv * R2
-    leak = p.Ct * (P1 - P2)
-    dP1 = p.beta / V1 * (Q1 - p.A1 * v - leak)
-    dP2 = p.beta / V2 * (-Q2 + p.A2 * v + leak)
-    Ff = fr_mod.force(v, z, prm.friction)
-    dv = (p.A1 * P1 - p.A2 * P2 - Ff - p.B * v - d) / m
-    return jnp.stack([v, dv, dP1, dP2])
-
-
-def full_rhs(x, us, d, prm: Params, m):
-    """d/dt of the six-state vector (for reference solvers and tests)."""
-    q = mech_hyd_rhs(x[:4], x[4], x[5], d, prm, m)
-    dz = fr_mod.bristle_derivative(x[1], x[4], prm.friction)
-    dxv = (jnp.clip(us, -prm.plant.umax, prm.plant.umax) - x[5]) / prm.plant.tau_v
-    return jnp.concatenate([q, jnp.stack([dz, dxv])])
 
 
 def _valve_decay(s, tau):
