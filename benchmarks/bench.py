@@ -43,7 +43,7 @@ def engine_rate(ctrl, n, precision, duration, sensors="bench", block=None, reps_
 
     import ehss_jax as E
     from ehss_jax.simulate import broadcast_batch, specialise
-    from ehss_jax.sweep import _block_program, run_blocks
+    from ehss_jax.experiments.sweep import _block_program, run_blocks
 
     setup = E.paper()
     prm = setup.params._replace(sensors=E.SENSOR_PRESETS[sensors])
@@ -87,7 +87,7 @@ def engine_rate(ctrl, n, precision, duration, sensors="bench", block=None, reps_
 def numpy_pid(n, duration, substeps=10, rate=1000.0):
     """Batched numpy closed loop: the engine's plant scheme and PID law, clean sensors."""
     import ehss_jax as E
-    from ehss_jax.params import Params
+    from ehss_jax.model.params import Params
 
     g = E.paper().pid
     p, f = Params().plant, Params().friction
@@ -166,7 +166,7 @@ def scipy_rate(n_var, duration):
     import ehss_jax as E
 
     g = E.paper().pid
-    prm = E.params.Params()
+    prm = E.model.params.Params()
     t0 = time.perf_counter()
     for i in range(n_var):
         pl = Plant(prm.plant._replace(m=40.0 * (0.9 + 0.2 * i / max(1, n_var - 1))), prm.friction)
@@ -220,7 +220,7 @@ def tune_step_ratio(ctrl, mode="forward", reps=2):
     import jax
     import jax.numpy as jnp
 
-    from ehss_jax import tune as T
+    from ehss_jax.experiments import tune as T
 
     spec, cfg = T.load_tune(ROOT / "sweeps" / f"tune_{ctrl}.toml")
     if mode != cfg.mode:
@@ -292,7 +292,7 @@ def roofline(rates):
     import jax.numpy as jnp
 
     import ehss_jax as E
-    from ehss_jax import plant as P
+    from ehss_jax.model import plant as P
 
     prm = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), E.paper().params)
     c = P.coefficients(prm, prm.plant.m, jnp.asarray(1e-4, jnp.float32), lam=2.0)
@@ -314,7 +314,7 @@ def memory_vs_duration(durations=(0.5, 2.0, 8.0)):
     """XLA's temp + argument bytes of the block program at several horizons (no trajectory)."""
     import ehss_jax as E
     from ehss_jax.simulate import broadcast_batch, specialise
-    from ehss_jax.sweep import _block_program
+    from ehss_jax.experiments.sweep import _block_program
 
     setup = E.paper()
     out = {}
@@ -335,6 +335,7 @@ def main(argv=None):
 
     import ehss_jax as E
 
+    E.configure_cpu()  # the flags the ehss command uses, before JAX starts its backends
     E.enable_x64()
     dur = 0.2 if args.quick else 0.5
     batches = [1, 256, 4096] if args.quick else [1, 256, 4096, 16384, 65536]

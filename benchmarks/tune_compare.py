@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.optimize import minimize
 
-from ehss_jax.tune import load_tune, make_batch, make_loss, run_tune
+from ehss_jax.experiments.tune import load_tune, make_batch, make_loss, run_tune
 
 
 def main(argv=None):
@@ -38,6 +38,7 @@ def main(argv=None):
     if spec.precision == "float64":
         import ehss_jax
 
+        ehss_jax.configure_cpu()
         ehss_jax.enable_x64()
     if args.steps:
         cfg.steps = args.steps

@@ -15,7 +15,7 @@ import time
 import jax
 import jax.numpy as jnp
 
-from ehss_jax.tune import _divisor_near, _memory, load_tune, make_batch, make_loss
+from ehss_jax.experiments.tune import _divisor_near, _memory, load_tune, make_batch, make_loss
 
 
 def main(argv=None):
@@ -25,6 +25,7 @@ def main(argv=None):
     if load_tune(path)[0].precision == "float64":
         import ehss_jax
 
+        ehss_jax.configure_cpu()
         ehss_jax.enable_x64()
     for duration in (1.0, 2.0, 4.0):
         spec, cfg = load_tune(path, overrides={"duration": duration, "settle": 0.5})

@@ -1,30 +1,21 @@
 """ehss-jax: vectorised closed-loop simulation of electro-hydraulic servo position control.
 
-Public surface: parameter pytrees (:mod:`ehss_jax.params`), the pure closed-loop
-function :func:`simulate` and its jitted/vmapped forms, the paper's scenarios, and
-the three controllers.
+Public surface: parameter pytrees (:mod:`ehss_jax.model.params`), the pure closed-loop
+function :func:`simulate`, the batched evaluator and its jitted forms, the paper's
+scenarios, and the three controllers.
+
+Importing the package changes no global state. For the sweep engine's throughput on a
+multi-core CPU call :func:`configure_cpu` before the first JAX computation (the ``ehss``
+command does).
 """
 
-from importlib.metadata import PackageNotFoundError, version
-
-from . import _platform  # noqa: F401  (XLA CPU defaults: must run before JAX creates its backends)
-
-try:
-    __version__ = version("ehss-jax")
-except PackageNotFoundError:  # running from a source tree without installing
-    __version__ = "0.0.0+local"
+from ._platform import configure_cpu, enable_x64
+from ._version import __version__
 
 
-def enable_x64(on: bool = True) -> None:
-    """Switch JAX's 64-bit mode; call before any array is made (float64 runs need it)."""
-    import jax
-
-    jax.config.update("jax_enable_x64", on)
-
-
-from .controllers import CONTROLLERS, LABELS  # noqa: E402
-from .metrics import Metrics  # noqa: E402
-from .params import (  # noqa: E402
+from .model.controllers import CONTROLLERS, LABELS
+from .model.metrics import Metrics
+from .model.params import (
     BSCGains,
     FrictionParams,
     LoadParams,
@@ -38,13 +29,13 @@ from .params import (  # noqa: E402
     SimConfig,
     WFCGains,
     SENSOR_PRESETS,
-    paper,
 )
-from .scenarios import PAPER_TABLE2, SCENARIOS  # noqa: E402
-from .simulate import Result, broadcast_batch, simulate, simulate_batch, simulate_jit  # noqa: E402
+from .experiments.gains import paper
+from .model.scenarios import PAPER_TABLE2, SCENARIOS
+from .simulate import Result, broadcast_batch, simulate, simulate_batch, simulate_jit
 
 __all__ = [
-    "BSCGains", "CONTROLLERS", "FrictionParams", "LABELS", "LoadParams", "Metrics", "Model", "PAPER_TABLE2",
+    "BSCGains", "CONTROLLERS", "configure_cpu", "FrictionParams", "LABELS", "LoadParams", "Metrics", "Model", "PAPER_TABLE2",
     "PIDGains", "Params", "PlantParams", "Result", "SCENARIOS", "SENSOR_PRESETS", "Scenario", "SensorParams",
     "Setup", "SimConfig", "WFCGains", "broadcast_batch", "enable_x64", "paper", "simulate", "simulate_batch",
     "simulate_jit",

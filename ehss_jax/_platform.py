@@ -1,7 +1,12 @@
-"""CPU defaults applied when ehss_jax is imported before JAX starts its backends.
+"""Opt-in XLA CPU settings for throughput: :func:`configure_cpu`.
+
+Importing ehss_jax changes no process state. The ``ehss`` command calls
+:func:`configure_cpu` first thing; a library user who wants the same speed calls
+``ehss_jax.configure_cpu()`` before JAX starts its backends (before the first
+computation), or sets ``XLA_FLAGS`` to the same flags themselves.
 
 Two XLA settings, each measured in ``benchmarks/RESULTS.md``, and each only added when
-the user has not set it (in ``XLA_FLAGS``) and ``EHSS_JAX_PLATFORM_DEFAULTS`` is not "0":
+the user has not set it in ``XLA_FLAGS`` and ``EHSS_JAX_PLATFORM_DEFAULTS`` is not "0":
 
 * one host device per CPU core (``--xla_force_host_platform_device_count``). XLA splits
   each large loop fusion of one program across the cores, which costs a
@@ -11,13 +16,14 @@ the user has not set it (in ``XLA_FLAGS``) and ``EHSS_JAX_PLATFORM_DEFAULTS`` is
 * 512-bit vectors where the CPU has AVX-512 (``--xla_cpu_prefer_vector_width=512``;
   XLA's default is 256): 1.6x on the plant loop, 1.3x on the closed loop.
 
-Once JAX's backends exist these flags are read no more, so importing ehss_jax after
-the first JAX computation changes nothing.
+Once JAX's backends exist these flags are read no more, so a call after the first JAX
+computation has no effect (it says so by returning the flags with ``active=False``).
 """
 
 from __future__ import annotations
 
 import os
+import sys
 
 
 def _has_avx512() -> bool:
@@ -31,8 +37,29 @@ def _has_avx512() -> bool:
     return False
 
 
-def apply() -> list[str]:
-    """Add the defaults to ``XLA_FLAGS``; returns the flags added."""
+def _backends_started() -> bool:
+    if "jax" not in sys.modules:
+        return False
+    try:
+        from jax._src import xla_bridge
+
+        return bool(getattr(xla_bridge, "_backends", {}))
+    except Exception:  # a JAX without this private detail: assume the worst
+        return True
+
+
+ADDED: list[str] = []
+
+
+def configure_cpu() -> list[str]:
+    """Add the throughput flags to ``XLA_FLAGS`` for this process; returns the flags added.
+
+    Call before the first JAX computation. Flags the user already set are left alone;
+    ``EHSS_JAX_PLATFORM_DEFAULTS=0`` turns the whole function off.
+
+    Raises:
+        RuntimeError: JAX's backends already exist, so the flags could no longer take effect.
+    """
     if os.environ.get("EHSS_JAX_PLATFORM_DEFAULTS", "1") == "0":
         return []
     flags = os.environ.get("XLA_FLAGS", "")
@@ -44,8 +71,16 @@ def apply() -> list[str]:
     if "xla_cpu_prefer_vector_width" not in flags and _has_avx512():
         added.append("--xla_cpu_prefer_vector_width=512")
     if added:
+        if _backends_started():
+            raise RuntimeError("ehss_jax.configure_cpu() must run before the first JAX computation: "
+                               "JAX's backends exist already and read XLA_FLAGS no more")
         os.environ["XLA_FLAGS"] = " ".join([flags, *added]).strip()
+        ADDED[:] = added
     return added
 
 
-ADDED = apply()
+def enable_x64(on: bool = True) -> None:
+    """Switch JAX's 64-bit mode; call before any array is made (float64 runs need it)."""
+    import jax
+
+    jax.config.update("jax_enable_x64", on)

@@ -12,10 +12,10 @@ import math
 import sys
 import time
 
-from .controllers import NAMES
-from .params import SENSOR_PRESETS, ParamError
-from .scenarios import SCENARIOS
-from .spec import SpecError
+from .model.controllers import NAMES
+from .model.params import SENSOR_PRESETS, ParamError
+from .model.scenarios import SCENARIOS
+from .experiments.spec import SpecError
 
 EXIT_USAGE = 2
 DEFAULT_SPEC = "sweeps/monte_carlo.toml"
@@ -99,8 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _setup_from(args, scenario: str | None = None):
     """Nominal set, then the gains file, sensor preset and scenario, then ``--set`` overrides."""
-    from .gains import apply_gains, default_gains, read_gains_file
-    from .params import apply_overrides, paper
+    from .experiments.gains import apply_gains, default_gains, read_gains_file
+    from .model.params import apply_overrides
+    from .experiments.gains import paper
 
     setup = paper(default_gains=False)
     setup = apply_gains(setup, default_gains())
@@ -118,7 +119,7 @@ def _setup_from(args, scenario: str | None = None):
 
 
 def _config_from(args, record_every=0):
-    from .params import SimConfig
+    from .model.params import SimConfig
 
     if args.substeps < 1 or args.substeps > 1000:
         raise UsageError(f"--substeps = {args.substeps} is out of range: allowed [1, 1000]")
@@ -162,7 +163,7 @@ def cmd_simulate(args) -> int:
     if args.trajectory:
         import pandas as pd
 
-        from .table import write_parquet
+        from .experiments.table import write_parquet
 
         traj = pd.DataFrame(np.asarray(res.trajectory), columns=list(TRAJ_FIELDS))
         write_parquet(traj, args.trajectory, {"kind": "trajectory", **out, "sets": args.sets})
@@ -174,8 +175,8 @@ def cmd_simulate(args) -> int:
 def cmd_table(args) -> int:
     import jax
 
-    from . import __version__
-    from .table import format_table, ordering, run_table, write_parquet
+    from ._version import __version__
+    from .experiments.table import format_table, ordering, run_table, write_parquet
 
     setup = _setup_from(args)
     config = _config_from(args)
@@ -199,9 +200,9 @@ def cmd_table(args) -> int:
 
 
 def cmd_search_gains(args) -> int:
-    from .gain_search import search_all
-    from .gains import write_gains_file
-    from .params import SimConfig
+    from .experiments.gain_search import search_all
+    from .experiments.gains import write_gains_file
+    from .model.params import SimConfig
 
     if args.n < 2:
         raise UsageError(f"--n = {args.n} is out of range: allowed [2, inf)")
@@ -215,7 +216,7 @@ def cmd_search_gains(args) -> int:
 def cmd_sweep(args) -> int:
     from pathlib import Path
 
-    from .spec import load_spec
+    from .experiments.spec import load_spec
 
     if args.num_processes < 1:
         raise UsageError(f"--num-processes = {args.num_processes} is out of range: allowed [1, inf)")
@@ -230,7 +231,7 @@ def cmd_sweep(args) -> int:
     if spec.tune is not None:
         raise UsageError(f"{args.spec} is a tune spec (it has a [tune] table): run it with 'ehss tune'")
     if spec.precision == "float64":
-        from . import enable_x64
+        from ._platform import enable_x64
 
         enable_x64()
     import jax
@@ -239,8 +240,8 @@ def cmd_sweep(args) -> int:
         jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
                                    process_id=args.process_id, local_device_ids=None)
     n_dev = len(jax.local_devices())
-    from . import store
-    from .sweep import check_fit, default_out_dir, run_sweep, summarize
+    from .experiments import store
+    from .experiments.sweep import check_fit, default_out_dir, run_sweep, summarize
 
     try:
         check_fit(spec, n_dev)
@@ -277,11 +278,11 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_tune(args) -> int:
-    from .tune import load_tune, run_tune
+    from .experiments.tune import load_tune, run_tune
 
     spec, cfg = load_tune(args.spec)
     if spec.precision == "float64":
-        from . import enable_x64
+        from ._platform import enable_x64
 
         enable_x64()
     say = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr))
@@ -305,7 +306,7 @@ def cmd_report(args) -> int:
             classify(p)
     except ReportError as exc:
         raise UsageError(str(exc)) from None
-    from . import enable_x64
+    from ._platform import enable_x64
 
     enable_x64()
     index = build_report(args.inputs, args.out, simulate=not args.no_simulate)
@@ -318,10 +319,17 @@ COMMANDS = {"simulate": cmd_simulate, "table": cmd_table, "sweep": cmd_sweep, "t
 
 
 def main(argv=None) -> int:
+    from ._platform import configure_cpu
+
+    # The command owns its process, so it takes the throughput flags (the library does not).
+    try:
+        configure_cpu()
+    except RuntimeError:  # called in-process after JAX started (tests, notebooks): keep the devices there are
+        pass
     parser = build_parser()
     args = parser.parse_args(argv)  # argparse itself exits 2 on unknown choices
     if getattr(args, "precision", None) == "float64" and args.command not in ("sweep", "tune"):  # specs decide
-        from . import enable_x64
+        from ._platform import enable_x64
 
         enable_x64()
     try:

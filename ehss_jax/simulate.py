@@ -25,13 +25,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import metrics as met
-from . import noise as noise_mod
-from . import plant as plant_mod
-from . import sensors as sens
-from .controllers import CONTROLLERS
-from .params import Model, Params, Scenario, SimConfig, cast
-from .references import reference
+from .model import metrics as met
+from .model import noise as noise_mod
+from .model import plant as plant_mod
+from .model import sensors as sens
+from .model.controllers import CONTROLLERS
+from .model.params import Model, Params, Scenario, SimConfig, cast
+from .model.references import reference
 
 TWO_PI = 2.0 * jnp.pi
 

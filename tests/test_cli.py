@@ -11,8 +11,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from ehss_jax import cli
-from ehss_jax.gains import read_gains_file, write_gains_file
-from ehss_jax.params import paper
+from ehss_jax.experiments.gains import read_gains_file, write_gains_file
+from ehss_jax.experiments.gains import paper
 
 
 def run(capsys, *argv):

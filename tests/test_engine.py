@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 import ehss_jax as E
-from ehss_jax.controllers import wfc
-from ehss_jax.params import SENSOR_PRESETS, Model, WFCGains
+import ehss_jax.model.params  # noqa: F401  (E.model.params)
+from ehss_jax.model.controllers import wfc
+from ehss_jax.model.params import SENSOR_PRESETS, Model, WFCGains
 from ehss_jax.simulate import TRAJ_FIELDS
 
 SHORT = E.SimConfig(duration=1.5, precision="float64")
@@ -46,10 +47,10 @@ def test_float32_matches_float64(ctrl):
 
 def test_plant_open_loop_float32_tracks_float64():
     """The plant alone in float32 stays within 1 um of float64 over 8 s of a sampled sine command."""
-    from ehss_jax import plant
+    from ehss_jax.model import plant
 
     def run(dtype):
-        prm = E.params.cast(SETUP.params, dtype)
+        prm = E.model.params.cast(SETUP.params, dtype)
 
         def sample(x, k):
             t = k.astype(dtype) * 1e-3
@@ -138,7 +139,7 @@ def test_metrics_match_recorded_trajectory():
 
 def test_welford_stable_in_float32():
     """sigma of a large-offset error in float32 keeps its digits (a sum-of-squares formula would not)."""
-    from ehss_jax import metrics as met
+    from ehss_jax.model import metrics as met
 
     rng = np.random.default_rng(0)
     e = (0.05 + 1e-5 * rng.standard_normal(20000)).astype(np.float32)
@@ -294,7 +295,7 @@ def test_compiled_in_exponent_gives_the_general_curve_and_flags_a_mismatch():
 
 
 def test_spec_config_compiles_in_lam_only_when_no_row_can_differ():
-    from ehss_jax.spec import parse_spec
+    from ehss_jax.experiments.spec import parse_spec
 
     base = 'name = "x"\nduration = 1.0\nsettle = 0.5\nscenarios = ["s30_050"]\n'
     assert parse_spec(base).config().stribeck_exponent == 2.0

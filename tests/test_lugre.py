@@ -35,8 +35,8 @@ from jax import lax
 from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
-from ehss_jax import friction as fm
-from ehss_jax.params import FrictionParams
+from ehss_jax.model import friction as fm
+from ehss_jax.model.params import FrictionParams
 
 # ---------------------------------------------------------------------------
 # Paper parameters and an independent numpy model
@@ -171,8 +171,8 @@ def _run_history(z0, v, h, fr):
 def test_plant_bristle_pieces_are_the_exact_frozen_velocity_solution(fr, lam):
     """The plant's in-loop rate, steady state and relaxation (plant._friction_at, friction.z_relax)
     against numpy: a = sigma0 |v| / g(v) and z(s) = v/a + (z0 - v/a) exp(-a s), a s up to ~1e9."""
-    from ehss_jax import plant as pm
-    from ehss_jax.params import Params
+    from ehss_jax.model import plant as pm
+    from ehss_jax.model.params import Params
 
     rng = np.random.default_rng(7)
     n = 4000

@@ -6,7 +6,7 @@ import numpy as np
 from jax.extend.random import threefry_2x32
 from scipy import stats
 
-from ehss_jax import noise
+from ehss_jax.model import noise
 
 
 def test_block_function_is_threefry_2x32_bit_for_bit():

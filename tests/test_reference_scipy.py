@@ -36,9 +36,9 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from ehss_jax import plant as plant_mod
-from ehss_jax.params import SENSOR_PRESETS, Params, PIDGains, SimConfig
-from ehss_jax.scenarios import SCENARIOS
+from ehss_jax.model import plant as plant_mod
+from ehss_jax.model.params import SENSOR_PRESETS, Params, PIDGains, SimConfig
+from ehss_jax.model.scenarios import SCENARIOS
 from ehss_jax.simulate import TRAJ_FIELDS, simulate_jit
 
 from _reference import ATOL, RTOL, Plant

@@ -11,10 +11,10 @@ import pytest
 
 from ehss_jax import cli
 from ehss_jax.report import build_report
-from ehss_jax.scenarios import PAPER_TABLE2
-from ehss_jax.spec import parse_spec
-from ehss_jax.sweep import run_sweep
-from ehss_jax.tune import run_tune, tune_config
+from ehss_jax.model.scenarios import PAPER_TABLE2
+from ehss_jax.experiments.spec import parse_spec
+from ehss_jax.experiments.sweep import run_sweep
+from ehss_jax.experiments.tune import run_tune, tune_config
 
 SWEEP = """
 name = "small_{kind}"

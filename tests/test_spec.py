@@ -8,8 +8,8 @@ import pytest
 from scipy import stats
 
 from ehss_jax import cli
-from ehss_jax.sampling import Distribution, grid_values, unit_design
-from ehss_jax.spec import SpecError, column_names, load_spec, parse_spec, rows
+from ehss_jax.experiments.sampling import Distribution, grid_values, unit_design
+from ehss_jax.experiments.spec import SpecError, column_names, load_spec, parse_spec, rows
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -214,7 +214,7 @@ def test_fs_ratio_and_maps():
 
 
 def test_saltelli_design_structure():
-    from ehss_jax.sampling import saltelli
+    from ehss_jax.experiments.sampling import saltelli
 
     n, d = 16, 3
     u = unit_design("saltelli", n * (d + 2), d, seed=4)
@@ -238,7 +238,7 @@ def test_saltelli_design_structure():
 
 def test_sobol_estimators_on_the_ishigami_function():
     """First-order and total indices against the Ishigami function's analytic values."""
-    from ehss_jax.sensitivity import sobol_indices
+    from ehss_jax.report.sensitivity import sobol_indices
 
     n, d = 1 << 13, 3
     x = -np.pi + 2 * np.pi * unit_design("saltelli", n * (d + 2), d, seed=0)

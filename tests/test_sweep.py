@@ -19,9 +19,10 @@ import pyarrow.parquet as pq
 import pytest
 
 import ehss_jax as E
+import ehss_jax.model.params  # noqa: F401  (E.model.params)
 from ehss_jax import cli
-from ehss_jax.spec import column_names, parse_spec
-from ehss_jax.sweep import METRIC_COLUMNS, run_sweep
+from ehss_jax.experiments.spec import column_names, parse_spec
+from ehss_jax.experiments.sweep import METRIC_COLUMNS, run_sweep
 
 SPEC = """
 name = "tiny"
@@ -129,7 +130,7 @@ def test_values_match_direct_simulation_and_divergence_is_flagged(tmp_path, refe
             group = path.split(".")[0]
             if group in ("pid", "bsc", "wfc") and group != r["controller"]:
                 continue
-            setup = E.params.replace_path(setup, path, float(r[path]))
+            setup = E.model.params.replace_path(setup, path, float(r[path]))
         key = jax.random.fold_in(jax.random.fold_in(jax.random.key(5), int(r["sample_id"])), int(r["scenario_index"]))
         m = E.simulate_jit(r["controller"], setup.gains(r["controller"]), setup.params, setup.scenario, key, cfg,
                            setup.model).metrics
@@ -278,7 +279,7 @@ def test_two_processes_with_jax_distributed_equal_one(tmp_path, reference):
 
 
 def test_one_compile_per_controller_for_all_chunks(tmp_path):
-    from ehss_jax.sweep import _block_program
+    from ehss_jax.experiments.sweep import _block_program
 
     spec = parse_spec(SPEC.format(chunk=4).replace("duration = 0.6", "duration = 0.25"))  # a config of its own
     before = _block_program._cache_size()

@@ -10,8 +10,8 @@ import pandas as pd
 import pytest
 
 from ehss_jax import cli
-from ehss_jax.spec import SpecError, parse_spec
-from ehss_jax.tune import make_batch, make_loss, run_tune, tune_config
+from ehss_jax.experiments.spec import SpecError, parse_spec
+from ehss_jax.experiments.tune import make_batch, make_loss, run_tune, tune_config
 
 GAINS = {"pid": ["kp", "ki", "kd"], "bsc": ["k1", "k2", "k3"], "wfc": ["k1", "k2s1", "k3s1", "kI", "gamma1", "G4"]}
 

@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..controllers import LABELS, NAMES
-from ..spec import SCHEMA_VERSION
+from ..model.controllers import LABELS, NAMES
+from ..experiments.spec import SCHEMA_VERSION
 from . import _figures as fig
 
 REQUIRED_COLUMNS = ("variation_id", "sample_id", "controller", "scenario", "rmse_mm", "diverged")
@@ -116,9 +116,10 @@ nav a{margin-right:1em}.tw{overflow-x:auto;max-width:100%}"""
 def _table2_section(out: Path, tuned_gains: dict, simulate: bool) -> str:
     if not simulate:
         return ""
-    from ..gains import apply_gains
-    from ..params import SimConfig, paper
-    from ..table import ordering, run_table
+    from ..experiments.gains import apply_gains
+    from ..experiments.gains import paper
+    from ..model.params import SimConfig
+    from ..experiments.table import ordering, run_table
 
     parts = ['<h2 id="table2">Table 2 in simulation</h2>',
              "<p>Five paper scenarios, bench sensors, float64, 8 s with metrics after 1 s, nominal plant; "
@@ -147,9 +148,10 @@ def _tracking_section(out: Path, tuned_gains: dict, simulate: bool) -> str:
         return ""
     import jax
 
-    from ..gains import apply_gains
-    from ..params import SimConfig, paper
-    from ..scenarios import DESCRIPTIONS, SCENARIOS
+    from ..experiments.gains import apply_gains
+    from ..experiments.gains import paper
+    from ..model.params import SimConfig
+    from ..model.scenarios import DESCRIPTIONS, SCENARIOS
     from ..simulate import TRAJ_FIELDS, simulate_batch
 
     setup = apply_gains(paper(), tuned_gains) if tuned_gains else paper()
@@ -269,7 +271,7 @@ def _sensitivity_section(name: str, df: pd.DataFrame, ident: dict, out: Path) ->
 
 def _sobol_part(name: str, df: pd.DataFrame, ident: dict, out: Path) -> str:
     """First-order and total Sobol indices when the sweep used a Saltelli design (no grid axes)."""
-    from ..sensitivity import sobol_indices
+    from .sensitivity import sobol_indices
 
     dists = ident.get("distributions", [])
     if ident.get("design") != "saltelli" or not dists or any(b["axes"] for b in ident.get("grid_blocks", [])):
@@ -325,7 +327,7 @@ def _provenance(sweeps: list, tunes: list) -> str:
     import jax
     import pyarrow.parquet as pq
 
-    from .. import __version__
+    from .._version import __version__
 
     parts = ['<h2 id="provenance">Provenance</h2>',
              f"<p>Report built {datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds')} with "
@@ -368,7 +370,7 @@ def build_report(inputs, out_dir, simulate: bool = True) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     sweeps = [(p, info) for p, kind, info in classified if kind == "sweep"]
     tunes = [(p, info) for p, kind, info in classified if kind == "tune"]
-    from ..gains import read_gains_file
+    from ..experiments.gains import read_gains_file
 
     tuned = {}
     for p, s in tunes:

@@ -12,13 +12,13 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 from matplotlib.colors import LogNorm  # noqa: E402
 
-from ..controllers import LABELS  # noqa: E402
+from ..model.controllers import LABELS  # noqa: E402
 
 COLORS = {"pid": "#d62728", "bsc": "#1f77b4", "wfc": "#2ca02c"}
 
 
 def unit_of(param: str) -> str:
-    from ..params import FIELDS
+    from ..model.params import FIELDS
 
     group, _, name = param.rpartition(".")
     spec = FIELDS.get(group, {}).get(name)

@@ -29,9 +29,10 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.stats import qmc
 
-from .params import GAINS_TYPES, SENSOR_PRESETS, Setup, SimConfig, paper
-from .scenarios import SCENARIOS
-from .simulate import simulate_batch
+from ..model.params import GAINS_TYPES, SENSOR_PRESETS, Setup, SimConfig
+from .gains import paper
+from ..model.scenarios import SCENARIOS
+from ..simulate import simulate_batch
 
 
 class Space(NamedTuple):

@@ -39,10 +39,10 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import __version__
+from .._version import __version__
 from .gains import write_gains_file
-from .params import FIELDS, GAINS_TYPES, SimConfig, suggest
-from .simulate import simulate
+from ..model.params import FIELDS, GAINS_TYPES, SimConfig, suggest
+from ..simulate import simulate
 from .spec import Spec, SpecError, rows, setup_from_columns
 from .store import atomic_write_bytes
 
@@ -357,7 +357,7 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
         "date": datetime.date.today().isoformat(), "train_runs": n_train, "validation_runs": n_val,
     }
     out_dir.mkdir(parents=True, exist_ok=True)
-    from .params import Setup
+    from ..model.params import Setup
     from .table import write_parquet
 
     write_gains_file(out_dir / "gains.json", Setup()._replace(**{cfg.controller: gains}), [cfg.controller],

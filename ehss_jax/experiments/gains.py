@@ -12,7 +12,7 @@ import tempfile
 from importlib import resources
 from pathlib import Path
 
-from .params import GAINS_TYPES, ParamError, Setup, check_value, suggest
+from ..model.params import GAINS_TYPES, ParamError, Setup, check_value, suggest
 
 DEFAULT_GAINS_RESOURCE = "default_gains.json"
 
@@ -82,3 +82,19 @@ def write_gains_file(path, setup: Setup, controllers, meta: dict | None = None) 
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def paper(default_gains: bool = True) -> Setup:
+    """The ``paper`` nominal set of MODEL.md section 1 with ``bench`` sensors.
+
+    Lives here, not in the model, because the model knows no gains files.
+
+    Args:
+        default_gains: apply the shipped default gains (``ehss_jax/data/default_gains.json``,
+            obtained by :mod:`ehss_jax.experiments.gain_search`); False keeps the class defaults.
+    """
+    setup = Setup()
+    return apply_gains(setup, _shipped()) if default_gains else setup
+
+
+_shipped = default_gains  # paper()'s argument shadows the function's name

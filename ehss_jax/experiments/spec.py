@@ -27,12 +27,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .controllers import NAMES as CONTROLLER_NAMES
+from ..model.controllers import NAMES as CONTROLLER_NAMES
 from .gains import parse_gains, read_gains_file
-from .params import (FIELDS, GAINS_TYPES, SENSOR_PRESETS, Model, ParamError, Scenario, Setup, check_setup,
+from ..model.params import (FIELDS, GAINS_TYPES, SENSOR_PRESETS, Model, ParamError, Scenario, Setup, check_setup,
                      check_value, flatten, suggest)
 from .sampling import DESIGNS, DIST_ARGS, DISTRIBUTIONS, Distribution, grid_values, unit_design
-from .scenarios import SCENARIOS
+from ..model.scenarios import SCENARIOS
 
 SCHEMA_VERSION = 1
 
@@ -129,7 +129,7 @@ class Spec:
 
     def config(self):
         """The runs' SimConfig; the Stribeck exponent is compiled in when no row can differ from 2."""
-        from .params import FrictionParams, SimConfig
+        from ..model.params import FrictionParams, SimConfig
 
         varied = {p for _, g in self.blocks for p, _, _ in g} | {p for p, _ in self.dists}
         lam = self.fixed.get("friction.lam", FrictionParams().lam)
@@ -594,7 +594,7 @@ def setup_from_columns(cols: dict[str, np.ndarray], controller: str) -> Setup:
     def group(tp, prefix):
         return tp(**{k: cols[f"{prefix}.{k}"] for k in tp._fields})
 
-    from .params import FrictionParams, LoadParams, PlantParams, SensorParams
+    from ..model.params import FrictionParams, LoadParams, PlantParams, SensorParams
 
     setup = Setup(
         plant=group(PlantParams, "plant"), friction=group(FrictionParams, "friction"), load=group(LoadParams, "load"),

@@ -310,21 +310,6 @@ SENSOR_PRESETS = {
 }
 
 
-def paper(default_gains: bool = True) -> Setup:
-    """The ``paper`` nominal set of MODEL.md section 1 with ``bench`` sensors.
-
-    Args:
-        default_gains: apply the shipped default gains (``ehss_jax/data/default_gains.json``,
-            obtained by :mod:`ehss_jax.gain_search`); False keeps the class defaults.
-    """
-    setup = Setup()
-    if default_gains:
-        from .gains import apply_gains, default_gains as _defaults
-
-        setup = apply_gains(setup, _defaults())
-    return setup
-
-
 # --- validation ------------------------------------------------------------
 
 

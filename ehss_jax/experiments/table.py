@@ -10,10 +10,10 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from .controllers import LABELS, NAMES
-from .params import Setup, SimConfig
-from .scenarios import DESCRIPTIONS, PAPER_COLUMNS, PAPER_TABLE2, SCENARIOS
-from .simulate import simulate, specialise
+from ..model.controllers import LABELS, NAMES
+from ..model.params import Setup, SimConfig
+from ..model.scenarios import DESCRIPTIONS, PAPER_COLUMNS, PAPER_TABLE2, SCENARIOS
+from ..simulate import simulate, specialise
 
 METRIC_COLUMNS = ("ptp_mm", "mse_mm2", "rmse_mm", "me_mm", "sigma_mm", "mean_mm", "u_rms", "u_peak", "sat_frac",
                   "diverged")

@@ -36,9 +36,10 @@ import jax
 import numpy as np
 import pyarrow as pa
 
-from . import __version__, store
-from .metrics import Metrics
-from .simulate import simulate
+from .._version import __version__
+from . import store
+from ..model.metrics import Metrics
+from ..simulate import simulate
 from .spec import SCHEMA_VERSION, Spec, column_names, plant_samples, rows, setup_from_columns, shared_columns
 
 METRIC_COLUMNS = tuple(Metrics._fields)
