@@ -7,6 +7,7 @@ import pytest
 
 import ehss_jax as E
 import ehss_jax.model.params  # noqa: F401  (E.model.params)
+from ehss_jax.model import design_model as dm
 from ehss_jax.model.controllers import wfc
 from ehss_jax.model.params import SENSOR_PRESETS, Model, WFCGains
 from ehss_jax.simulate import TRAJ_FIELDS
@@ -196,7 +197,7 @@ def test_divergence_is_flagged_not_fatal():
 def _random_wfc_point(rng, gains):
     model = Model()
     lo, hi = (np.asarray(b) for b in wfc.theta_bounds(gains, model))
-    zm = float(wfc.z_max(model))
+    zm = float(dm.z_max(model))
     state = np.concatenate([rng.uniform(lo, hi), rng.uniform(-zm, zm, 2), rng.normal(0, 1e-4, 1)])
     meas = np.array([rng.uniform(-0.05, 0.05), rng.normal(0, 0.05), rng.uniform(2e6, 5e6), rng.uniform(2e6, 5e6)])
     ref = np.array([rng.uniform(-0.05, 0.05), rng.normal(0, 0.1), rng.normal(0, 0.5), rng.normal(0, 2.0)])
@@ -238,7 +239,7 @@ def test_projection_keeps_estimates_in_bounds():
     gains = WFCGains(G1=1e12, G2=1e9, G3=1e9, G4=1e9, gamma1=1e3, gamma2=1e3)
     model = Model()
     lo, hi = (np.asarray(b) for b in wfc.theta_bounds(gains, model))
-    zm = float(wfc.z_max(model))
+    zm = float(dm.z_max(model))
     step = jax.jit(jax.vmap(lambda s, m, r: wfc.step(s, m, r, gains, model, 1e-3)[0]))
     n = 4096
     states, meas, refs = zip(*(_random_wfc_point(rng, gains) for _ in range(n)))

@@ -10,7 +10,8 @@ are advanced by their exact solutions instead of by RK4 stages:
   stage time s, including tau_v -> 0;
 * the bristle state ``z`` at stage i is the exact frozen-velocity solution
   (:func:`friction.z_relax`) driven by the velocity that RK4 uses as stage i's
-  position increment, so the scheme equals RK4 when the bristle dynamics are slow
+  position increment (:func:`lugre_rk4`, the scheme for any mass with LuGre friction,
+  which the LuGre behaviour tests drive with a unit mass), so the scheme equals RK4 when the bristle dynamics are slow
   and stays stable (z tends to its steady state) when sigma0|v|/gF times the step
   is large. The end-of-step z is the RK4-weighted mean of the four stage
   velocities' exact updates. Order: 4 for the mechanical/hydraulic states when z is
@@ -51,12 +52,22 @@ def _safe_sqrt_jvp(primals, tangents):
     return r, jnp.where(pos, 0.5 / jnp.where(pos, r, 1.0), 0.0) * dx
 
 
-def valve_roots(P1, P2, sign_pos, p: PlantParams):
+def valve_roots(P1, P2, sign_pos, Ps, Pr):
     """(R1, R2) orifice pressure roots [sqrt(Pa)] for spool sign (True: xv >= 0)."""
     # select the argument, then take one root: half the square roots of selecting roots
-    R1 = safe_sqrt(jnp.where(sign_pos, p.Ps - P1, P1 - p.Pr))
-    R2 = safe_sqrt(jnp.where(sign_pos, P2 - p.Pr, p.Ps - P2))
+    R1 = safe_sqrt(jnp.where(sign_pos, Ps - P1, P1 - Pr))
+    R2 = safe_sqrt(jnp.where(sign_pos, P2 - Pr, Ps - P2))
     return R1, R2
+
+
+def min_volume(V01, V02):
+    """Floor of a chamber volume [m^3]: keeps beta/V finite if a run drives the piston to an end."""
+    return 1e-3 * jnp.minimum(V01, V02)
+
+
+def chamber_volumes(y, V01, V02, A1, A2, vmin):
+    """V1 = V01 + A1 y, V2 = V02 - A2 y [m^3], floored at ``vmin``."""
+    return jnp.maximum(V01 + A1 * y, vmin), jnp.maximum(V02 - A2 * y, vmin)
 
 
 def load_force(t, load: LoadParams):
@@ -93,15 +104,7 @@ class Coefficients(NamedTuple):
     inv_m: Any
     dec_half: Any  # exp(-h/2/tau_v), 0 for an ideal valve
     dec_full: Any  # exp(-h/tau_v)
-    sigma0: Any
-    sigma1: Any
-    sigma2: Any
-    Fc: Any
-    dF: Any  # Fs - Fc
-    inv_vs: Any
-    lam: Any
-    inv_sigma0: Any
-    zb: Any
+    lugre: fr_mod.LuGre
     load: LoadParams
 
 
@@ -115,42 +118,73 @@ def coefficients(prm: Params, m, h, lam=None) -> Coefficients:
     dec_half = _valve_decay(0.5 * h, p.tau_v)
     return Coefficients(
         h=h, A1=p.A1, A2=p.A2, Ps=p.Ps, Pr=p.Pr, kq=p.kq, Ct=p.Ct, beta=p.beta, B=p.B, V01=p.V01,
-        V02=p.V02, vmin=1e-3 * jnp.minimum(p.V01, p.V02), inv_m=1.0 / m, dec_half=dec_half,
-        dec_full=_valve_decay(h, p.tau_v), sigma0=fr.sigma0, sigma1=fr.sigma1, sigma2=fr.sigma2,
-        Fc=fr.Fc, dF=fr.Fs - fr.Fc, inv_vs=1.0 / fr.vs, lam=fr.lam if lam is None else lam, inv_sigma0=1.0 / fr.sigma0,
-        zb=fr_mod.z_bound(fr), load=prm.load,
+        V02=p.V02, vmin=min_volume(p.V01, p.V02), inv_m=1.0 / m, dec_half=dec_half,
+        dec_full=_valve_decay(h, p.tau_v), lugre=fr_mod.lugre(fr, lam), load=prm.load,
     )
 
 
-def _friction_at(v, c: Coefficients):
-    """(a, zss) at velocity v: bristle decay rate sigma0|v|/gF [1/s] and steady state v/a [m].
-
-    ``zss = sign(v) gF / sigma0`` needs no division by a, so it is exact at v = 0.
-    """
-    r = jnp.abs(v) * c.inv_vs
-    if isinstance(c.lam, int | float) and float(c.lam).is_integer() and c.lam >= 1:
-        rl = jax.lax.integer_pow(r, int(c.lam))  # a static exponent: products, no exp/log
-    else:
-        rl = fr_mod._safe_pow(r, c.lam)
-    g = c.Fc + c.dF * jnp.exp(-rl)
-    a = c.sigma0 * jnp.abs(v) / jnp.maximum(g, 1e-12)
-    return a, jnp.sign(v) * g * c.inv_sigma0
-
-
 def _stage(y, v, P1, P2, z, a, xv, d, c: Coefficients):
-    """(dv, dP1, dP2) at one RK stage; a is the bristle rate at this stage's v."""
-    V1 = jnp.maximum(c.V01 + c.A1 * y, c.vmin)
-    V2 = jnp.maximum(c.V02 - c.A2 * y, c.vmin)
-    pos = xv >= 0
-    R1 = safe_sqrt(jnp.where(pos, c.Ps - P1, P1 - c.Pr))
-    R2 = safe_sqrt(jnp.where(pos, P2 - c.Pr, c.Ps - P2))
+    """(dy, dv, dP1, dP2) of MODEL.md section 1 at one RK stage; a is the bristle rate at this stage's v."""
+    V1, V2 = chamber_volumes(y, c.V01, c.V02, c.A1, c.A2, c.vmin)
+    R1, R2 = valve_roots(P1, P2, xv >= 0, c.Ps, c.Pr)
     leak = c.Ct * (P1 - P2)
     r = c.beta / (V1 * V2)  # one division for beta/V1 = r V2 and beta/V2 = r V1
     dP1 = r * V2 * (c.kq * xv * R1 - c.A1 * v - leak)
     dP2 = r * V1 * (-c.kq * xv * R2 + c.A2 * v + leak)
-    Ff = c.sigma0 * z + c.sigma1 * (v - a * z) + c.sigma2 * v
-    dv = (c.A1 * P1 - c.A2 * P2 - Ff - c.B * v - d) * c.inv_m
-    return dv, dP1, dP2
+    dv = (c.A1 * P1 - c.A2 * P2 - fr_mod.force(v, z, a, c.lugre) - c.B * v - d) * c.inv_m
+    return v, dv, dP1, dP2
+
+
+def lugre_rk4(q0, z0, deriv, h, c: fr_mod.LuGre):
+    """One step h of RK4 on the slow states ``q`` with the bristle state z advanced exactly.
+
+    Args:
+        q0: tuple of slow states at the step's start; ``q0[1]`` is the velocity the friction sees.
+        z0: bristle state at the start.
+        deriv: ``deriv(q, z, a, i) -> dq/dt`` at RK stage i (0: start, 1 and 2: midpoint,
+            3: end) with z the stage's bristle state and a its rate (:func:`friction.bristle`).
+        h: step [s].
+        c: LuGre constants.
+
+    Returns:
+        (q1, z1): the slow states and the bristle state (clipped to its bound) after h.
+
+    Stage i's z is the exact frozen-velocity update from z0 driven by the velocity RK4
+    uses for stage i's position increment; the end-of-step z is the RK4-weighted mean of
+    the four stage velocities' exact updates over the whole step.
+    """
+    half = 0.5 * h
+
+    def ahead(q, k, s):
+        return tuple(qi + s * ki for qi, ki in zip(q0, k))
+
+    a0, zss0 = fr_mod.bristle(q0[1], c)
+    k1 = deriv(q0, z0, a0, 0)
+    e0 = jnp.expm1(-a0 * half)
+    q2, z2 = ahead(q0, k1, half), fr_mod.z_relax(z0, zss0, e0)
+
+    a2, zss2 = fr_mod.bristle(q2[1], c)
+    k2 = deriv(q2, z2, a2, 1)
+    e2 = jnp.expm1(-a2 * half)
+    q3, z3 = ahead(q0, k2, half), fr_mod.z_relax(z0, zss2, e2)
+
+    a3, zss3 = fr_mod.bristle(q3[1], c)
+    k3 = deriv(q3, z3, a3, 2)
+    e3f = jnp.expm1(-a3 * h)
+    q4, z4 = ahead(q0, k3, h), fr_mod.z_relax(z0, zss3, e3f)
+
+    a4, zss4 = fr_mod.bristle(q4[1], c)
+    k4 = deriv(q4, z4, a4, 3)
+    e4f = jnp.expm1(-a4 * h)
+
+    h6 = h / 6.0
+    q1 = tuple(qi + h6 * (p1 + 2.0 * p2 + 2.0 * p3 + p4) for qi, p1, p2, p3, p4 in zip(q0, k1, k2, k3, k4))
+    # expm1(-2x) = e (e + 2) with e = expm1(-x): the full-step updates of stages 1 and 2 from their
+    # half-step ones, without two more transcendentals
+    e0f = e0 * (e0 + 2.0)
+    e2f = e2 * (e2 + 2.0)
+    dz = -(e0f * (zss0 - z0) + 2.0 * e2f * (zss2 - z0) + 2.0 * e3f * (zss3 - z0) + e4f * (zss4 - z0)) / 6.0
+    return q1, jnp.clip(z0 + dz, -c.zb, c.zb)
 
 
 def _step(s, us, t, d_extra, c: Coefficients):
@@ -161,47 +195,16 @@ def _step(s, us, t, d_extra, c: Coefficients):
     du = xv0 - us
     xv_half = us + du * c.dec_half
     xv_full = us + du * c.dec_full
-    d_0 = load_force(t, c.load) + d_extra
     d_half = load_force(t + half, c.load) + d_extra
-    d_full = load_force(t + h, c.load) + d_extra
+    # spool and load at the stage times 0, h/2, h/2, h (the spool by its exact solution)
+    xvs = (xv0, xv_half, xv_half, xv_full)
+    ds = (load_force(t, c.load) + d_extra, d_half, d_half, load_force(t + h, c.load) + d_extra)
 
-    def z_from(e, zss):
-        return fr_mod.z_relax(z0, zss, e)
+    def deriv(q, z, a, i):
+        return _stage(*q, z, a, xvs[i], ds[i], c)
 
-    a0, zss0 = _friction_at(v0, c)
-    k1v, k1p1, k1p2 = _stage(y0, v0, P10, P20, z0, a0, xv0, d_0, c)
-    e0 = jnp.expm1(-a0 * half)
-    y2, v2, P12, P22 = y0 + half * v0, v0 + half * k1v, P10 + half * k1p1, P20 + half * k1p2
-    z2 = z_from(e0, zss0)
-
-    a2, zss2 = _friction_at(v2, c)
-    k2v, k2p1, k2p2 = _stage(y2, v2, P12, P22, z2, a2, xv_half, d_half, c)
-    e2 = jnp.expm1(-a2 * half)
-    y3, v3, P13, P23 = y0 + half * v2, v0 + half * k2v, P10 + half * k2p1, P20 + half * k2p2
-    z3 = z_from(e2, zss2)
-
-    a3, zss3 = _friction_at(v3, c)
-    k3v, k3p1, k3p2 = _stage(y3, v3, P13, P23, z3, a3, xv_half, d_half, c)
-    e3f = jnp.expm1(-a3 * h)
-    y4, v4, P14, P24 = y0 + h * v3, v0 + h * k3v, P10 + h * k3p1, P20 + h * k3p2
-    z4 = z_from(e3f, zss3)
-
-    a4, zss4 = _friction_at(v4, c)
-    k4v, k4p1, k4p2 = _stage(y4, v4, P14, P24, z4, a4, xv_full, d_full, c)
-    e4f = jnp.expm1(-a4 * h)
-
-    h6 = h / 6.0
-    y1 = y0 + h6 * (v0 + 2.0 * v2 + 2.0 * v3 + v4)
-    v1 = v0 + h6 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
-    P11 = jnp.clip(P10 + h6 * (k1p1 + 2.0 * k2p1 + 2.0 * k3p1 + k4p1), 0.0, c.Ps)
-    P21 = jnp.clip(P20 + h6 * (k1p2 + 2.0 * k2p2 + 2.0 * k3p2 + k4p2), 0.0, c.Ps)
-    # expm1(-2x) = e (e + 2) with e = expm1(-x): the full-step updates of v0 and v2 from their
-    # half-step ones, without two more transcendentals
-    e0f = e0 * (e0 + 2.0)
-    e2f = e2 * (e2 + 2.0)
-    dz = -(e0f * (zss0 - z0) + 2.0 * e2f * (zss2 - z0) + 2.0 * e3f * (zss3 - z0) + e4f * (zss4 - z0)) / 6.0
-    z1 = jnp.clip(z0 + dz, -c.zb, c.zb)
-    return (y1, v1, P11, P21, z1, xv_full)
+    (y1, v1, P11, P21), z1 = lugre_rk4((y0, v0, P10, P20), z0, deriv, h, c.lugre)
+    return (y1, v1, jnp.clip(P11, 0.0, c.Ps), jnp.clip(P21, 0.0, c.Ps), z1, xv_full)
 
 
 def advance(x, us, t, d_extra, c: Coefficients, n: int):

@@ -20,22 +20,18 @@ def init(gains: BSCGains, model: Model, dtype):
     return jnp.zeros(1, dtype=dtype)
 
 
-def _theta3(model: Model):
-    return model.friction.sigma1 + model.friction.sigma2 + model.plant.B
-
-
 def alpha2(x1, x2, r0, r1, r2, gains: BSCGains, model: Model):
     e1 = x1 - r0
     x2eq = r1 - gains.k1 * e1
     dx2eq = r2 - gains.k1 * (x2 - r1)
     e2 = x2 - x2eq
-    return model.plant.m * dx2eq + _theta3(model) * x2 - gains.k2 * e2
+    return model.plant.m * dx2eq + dm.theta3(model) * x2 - gains.k2 * e2
 
 
 def step(state, meas, ref, gains: BSCGains, model: Model, dt):
     x1, x2, P1, P2 = meas[0], meas[1], meas[2], meas[3]
     x3 = dm.force(P1, P2, model)
-    dx2 = (x3 - _theta3(model) * x2) / model.plant.m
+    dx2 = (x3 - dm.theta3(model) * x2) / model.plant.m
     a2, da2 = jax.jvp(
         lambda a, b, c, d, e: alpha2(a, b, c, d, e, gains, model),
         (x1, x2, ref[0], ref[1], ref[2]),

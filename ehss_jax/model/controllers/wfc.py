@@ -23,36 +23,15 @@ from .. import design_model as dm
 from ..params import Model, WFCGains
 
 
-def theta_nominal(model: Model):
-    f = model.friction
-    zero = jnp.zeros_like(jnp.asarray(f.sigma0))
-    return jnp.stack([f.sigma0 + zero, f.sigma1 + zero, f.sigma1 + f.sigma2 + model.plant.B + zero, zero])
-
-
 def theta_bounds(gains: WFCGains, model: Model):
-    nom = theta_nominal(model)
+    nom = dm.theta_nominal(model)
     lo = jnp.concatenate([gains.th_lo * nom[:3], -jnp.reshape(gains.th4_max, (1,))])
     hi = jnp.concatenate([gains.th_hi * nom[:3], jnp.reshape(gains.th4_max, (1,))])
     return lo, hi
 
 
-def z_max(model: Model):
-    """alpha0 + alpha1 = Fs/sigma0 (nominal)."""
-    return model.friction.Fs / model.friction.sigma0
-
-
-def smooth_abs(x, eps):
-    return jnp.sqrt(x * x + eps * eps)
-
-
-def h_of(x2, gains: WFCGains, model: Model):
-    f = model.friction
-    g = (f.Fc + (f.Fs - f.Fc) * jnp.exp(-((x2 / f.vs) ** 2))) / f.sigma0
-    return smooth_abs(x2, gains.abs_eps) / g
-
-
 def init(gains: WFCGains, model: Model, dtype):
-    th = theta_nominal(model)
+    th = dm.theta_nominal(model)
     return jnp.concatenate([th, jnp.zeros(3, dtype=th.dtype)]).astype(dtype)
 
 
@@ -62,7 +41,7 @@ def alpha2(x1, x2, th, z1, z2, ie1, r0, r1, r2, gains: WFCGains, model: Model):
     x2eq = r1 - gains.k1 * e1 - gains.kI * ie1
     dx2eq = r2 - gains.k1 * (x2 - r1) - gains.kI * e1
     e2 = x2 - x2eq
-    h = h_of(x2, gains, model)
+    h = dm.h(x2, gains.abs_eps, model)
     a2 = (
         th[0] * z1 - th[1] * h * z2 + th[2] * x2 + th[3]
         + model.plant.m * dx2eq - (gains.k2s1 + gains.k2s2) * e2
@@ -86,7 +65,7 @@ def step_terms(state, meas, ref, gains: WFCGains, model: Model, dt):
     th, z1, z2, ie1 = state[:4], state[4], state[5], state[6]
     m = model.plant.m
     x3 = dm.force(P1, P2, model)
-    h = h_of(x2, gains, model)
+    h = dm.h(x2, gains.abs_eps, model)
     e1 = x1 - ref[0]
 
     def a2_fn(x1_, x2_, th_, z1_, z2_, ie1_, r0, r1, r2):
@@ -111,7 +90,7 @@ def step_terms(state, meas, ref, gains: WFCGains, model: Model, dt):
     # estimates actually move at; the unprojected rate at a bound would inject a
     # derivative of a motion that never happens.
     lo, hi = theta_bounds(gains, model)
-    zm = z_max(model)
+    zm = dm.z_max(model)
     th_new = jnp.clip(th + dt * dth, lo, hi)
     z1_new = jnp.clip(z1 + dt * dz1, -zm, zm)
     z2_new = jnp.clip(z2 + dt * dz2, -zm, zm)
