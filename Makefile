@@ -30,12 +30,16 @@ tune: $(STAMP)
 
 # The report on the default datasets; each is produced first if missing (sweeps resume, so a
 # finished one costs nothing).
+# Table 2 and the tracking figures come from the paper_table2 datasets (default and tuned gains):
+# the report itself simulates nothing.
 report: $(STAMP)
 	$(BIN)/ehss sweep sweeps/monte_carlo.toml --quiet
 	$(BIN)/ehss sweep sweeps/robustness_map.toml --quiet
+	$(BIN)/ehss sweep sweeps/paper_table2.toml --quiet
 	test -f results/tune/tune_wfc/gains.json || $(MAKE) tune
-	$(BIN)/ehss report results/monte_carlo results/robustness_map results/tune/tune_pid results/tune/tune_bsc \
-		results/tune/tune_wfc --out results/report
+	$(BIN)/ehss sweep sweeps/paper_table2.toml --quiet $(foreach g,$(TUNED),--gains $(g)) --out results/paper_table2_tuned
+	$(BIN)/ehss report results/paper_table2 results/paper_table2_tuned results/monte_carlo results/robustness_map \
+		results/tune/tune_pid results/tune/tune_bsc results/tune/tune_wfc --out results/report
 
 # Throughput against numpy and scipy, side by side (figures appended to benchmarks/RESULTS.md).
 bench: $(STAMP)

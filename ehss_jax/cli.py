@@ -15,7 +15,7 @@ import time
 from .model.controllers import NAMES
 from .model.params import SENSOR_PRESETS, ParamError
 from .model.scenarios import SCENARIOS
-from .experiments.spec import SpecError
+from .experiments.schema import CLI, SPEC, SpecError, check_flag
 
 EXIT_USAGE = 2
 DEFAULT_SPEC = "sweeps/monte_carlo.toml"
@@ -25,15 +25,13 @@ class UsageError(Exception):
     pass
 
 
-def _positive_float(name):
+def _number(name):
+    """argparse type: a number (its range is checked against the schema, as a spec's would be)."""
     def parse(text):
         try:
-            v = float(text)
+            return float(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{name} = '{text}' is not a number") from None
-        if not (math.isfinite(v) and v > 0):
-            raise argparse.ArgumentTypeError(f"{name} = {text} is out of range: allowed (0, inf)")
-        return v
 
     return parse
 
@@ -44,8 +42,8 @@ def _add_common(p: argparse.ArgumentParser) -> None:
                    help="override a parameter, e.g. plant.m=80, friction.sigma0=1e6, pid.kp=400 (repeatable)")
     p.add_argument("--gains", metavar="FILE.json", action="append", default=[],
                    help="gains file applied over the shipped defaults (repeatable, later files win)")
-    p.add_argument("--duration", type=_positive_float("--duration"), default=8.0, help="simulated time [s] (default 8)")
-    p.add_argument("--rate", type=_positive_float("--rate"), default=1000.0, help="control sample rate [Hz]")
+    p.add_argument("--duration", type=_number("--duration"), default=8.0, help="simulated time [s] (default 8)")
+    p.add_argument("--rate", type=_number("--rate"), default=1000.0, help="control sample rate [Hz]")
     p.add_argument("--substeps", type=int, default=10, help="plant substeps per sample (default 10)")
     p.add_argument("--precision", choices=("float32", "float64"), default="float64")
     p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
@@ -73,6 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace a different dataset in the output directory")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--chunk-size", type=int, help="rows per compiled batch (overrides the spec)")
+    p.add_argument("--gains", metavar="FILE.json", action="append", default=[],
+                   help="gains file applied over the spec's gains (repeatable, later files win)")
     p.add_argument("--precision", choices=("float32", "float64"), help="overrides the spec")
     p.add_argument("--coordinator", metavar="HOST:PORT", help="jax.distributed coordinator (multi-host)")
     p.add_argument("--num-processes", type=int, default=1, help="processes in a multi-host run (default 1)")
@@ -86,8 +86,6 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("report", help="HTML robustness report from sweep datasets and tuning results")
     p.add_argument("inputs", nargs="+", metavar="RESULTS_DIR", help="sweep dataset or tuning output directories")
     p.add_argument("--out", metavar="DIR", default="results/report", help="report folder (default results/report)")
-    p.add_argument("--no-simulate", action="store_true",
-                   help="skip the sections that simulate (Table 2, tracking): only the given results")
 
     p = sub.add_parser("search-gains", help="rerun the seeded search that produced the default gains")
     p.add_argument("--n", type=int, default=256, help="candidates per round per controller (default 256)")
@@ -121,13 +119,17 @@ def _setup_from(args, scenario: str | None = None):
 def _config_from(args, record_every=0):
     from .model.params import SimConfig
 
-    if args.substeps < 1 or args.substeps > 1000:
-        raise UsageError(f"--substeps = {args.substeps} is out of range: allowed [1, 1000]")
+    check_flag("--substeps", args.substeps, SPEC["substeps"])
+    check_flag("--duration", args.duration, SPEC["duration"])
+    check_flag("--rate", args.rate, SPEC["rate"])
+    check_flag("--seed", args.seed, SPEC["seed"])
     config = SimConfig(duration=args.duration, rate=args.rate, substeps=args.substeps, precision=args.precision,
                        record_every=record_every)
     if config.n_steps < 1:
         raise UsageError("--duration * --rate gives no sample: increase --duration or --rate")
-    if record_every and (record_every < 1 or config.n_steps % record_every):
+    if record_every:
+        check_flag("--record-every", record_every, CLI["record_every"])
+    if record_every and config.n_steps % record_every:
         raise UsageError(f"--record-every = {record_every} must be >= 1 and divide the {config.n_steps} samples")
     return config
 
@@ -143,7 +145,8 @@ def cmd_simulate(args) -> int:
     import jax
     import numpy as np
 
-    from .simulate import TRAJ_FIELDS, simulate_jit
+    from .model.scenarios import SCENARIOS
+    from .simulate import TRAJ_FIELDS, row_key, simulate_jit
 
     setup = _setup_from(args, args.scenario)
     config = _config_from(args, record_every=args.record_every if args.trajectory else 0)
@@ -151,7 +154,7 @@ def cmd_simulate(args) -> int:
         raise UsageError(f"--trajectory = '{args.trajectory}' must name a .parquet file")
     t0 = time.perf_counter()
     res = simulate_jit(args.controller, setup.gains(args.controller), setup.params, setup.scenario,
-                       jax.random.key(args.seed),
+                       row_key(args.seed, 0, list(SCENARIOS).index(args.scenario)),  # the table's row key
                        config, setup.model)
     res = jax.block_until_ready(res)
     wall = time.perf_counter() - t0
@@ -188,8 +191,8 @@ def cmd_table(args) -> int:
     print(f"Table 2 in simulation ({args.sensors} sensors, {args.precision}, {args.duration:g} s, "
           f"metrics after {float(setup.scenario.settle):g} s, seed {args.seed})")
     print(format_table(df))
-    print(f"compile {timing['compile_s']:.1f} s, run {timing['run_s']:.2f} s, total {wall:.1f} s "
-          f"(15 closed loops x {config.n_steps} samples x {config.substeps} substeps)")
+    print(f"{wall:.1f} s including compilation (15 closed loops x {config.n_steps} samples x "
+          f"{config.substeps} substeps; the rows of 'ehss sweep sweeps/paper_table2.toml')")
     if args.out:
         meta = {"kind": "table2", "sensors": args.sensors, "precision": args.precision, "seed": args.seed,
                 "duration_s": args.duration, "sets": args.sets, "gains": args.gains or ["default"],
@@ -204,8 +207,8 @@ def cmd_search_gains(args) -> int:
     from .experiments.gains import write_gains_file
     from .model.params import SimConfig
 
-    if args.n < 2:
-        raise UsageError(f"--n = {args.n} is out of range: allowed [2, inf)")
+    check_flag("--n", args.n, CLI["n"])
+    check_flag("--seed", args.seed, SPEC["seed"])
     setup, meta = search_all(n=args.n, seed=args.seed, config=SimConfig(precision=args.precision),
                              log=lambda s: print(s, file=sys.stderr))
     write_gains_file(args.out, setup, NAMES, meta)
@@ -218,8 +221,7 @@ def cmd_sweep(args) -> int:
 
     from .experiments.spec import load_spec
 
-    if args.num_processes < 1:
-        raise UsageError(f"--num-processes = {args.num_processes} is out of range: allowed [1, inf)")
+    check_flag("--num-processes", args.num_processes, CLI["num_processes"])
     if not 0 <= args.process_id < args.num_processes:
         raise UsageError(f"--process-id = {args.process_id} is out of range: allowed [0, {args.num_processes - 1}]")
     if args.num_processes > 1 and not args.coordinator:
@@ -227,7 +229,7 @@ def cmd_sweep(args) -> int:
     if args.num_processes > 1 and args.overwrite:
         raise UsageError("--overwrite is not supported with several processes: clear the directory first")
     spec = load_spec(args.spec, overrides={"chunk_size": args.chunk_size, "precision": args.precision,
-                                           "out": args.out})
+                                           "out": args.out}, gains_files=args.gains)
     if spec.tune is not None:
         raise UsageError(f"{args.spec} is a tune spec (it has a [tune] table): run it with 'ehss tune'")
     if spec.precision == "float64":
@@ -306,10 +308,7 @@ def cmd_report(args) -> int:
             classify(p)
     except ReportError as exc:
         raise UsageError(str(exc)) from None
-    from ._platform import enable_x64
-
-    enable_x64()
-    index = build_report(args.inputs, args.out, simulate=not args.no_simulate)
+    index = build_report(args.inputs, args.out)
     print(f"wrote {index}")
     return 0
 

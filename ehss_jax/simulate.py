@@ -128,7 +128,9 @@ def simulate(controller: str, gains, params: Params, scenario: Scenario, key, co
         d_rand = a_rand * aux[_DRAND] + b_rand * noise[3]
 
         e = ref[0] - x[0]
-        acc = met.update(acc, e, u, p.umax, (t >= scenario.settle) & ~diverged)
+        # the estimates in force this sample: those the controller just used
+        bound = None if ctrl.at_bound is None else ctrl.at_bound(cs, gains, model)
+        acc = met.update(acc, e, u, p.umax, (t >= scenario.settle) & ~diverged, bound)
 
         # Kept rolled: unrolling the substeps compiled 6x slower (30 s vs 5 s for a
         # gradient) for no measurable run-time gain on the CPU.
@@ -180,7 +182,7 @@ def simulate(controller: str, gains, params: Params, scenario: Scenario, key, co
         carry, traj = jax.lax.scan(step, carry0, None, length=n_steps)
     carry = carry[0]
     _, _, aux, acc, _ = carry
-    return Result(met.finalize(acc, aux[_DIV] > 0.5, aux[_TDIV]), traj)
+    return Result(met.finalize(acc, aux[_DIV] > 0.5, aux[_TDIV], estimates=ctrl.at_bound is not None), traj)
 
 
 def specialise(config: SimConfig, params: Params) -> SimConfig:
@@ -211,24 +213,105 @@ def simulate_jit(controller, gains, params, scenario, key, config=SimConfig(), m
     return _simulate_jit(controller, gains, params, scenario, key, specialise(config, params), model)
 
 
+# --- the batched evaluator -----------------------------------------------------------------
+
+
+def row_key(seed, sample_id, scenario_index):
+    """The noise key of one row: ``fold_in(fold_in(key(seed), sample_id), scenario_index)``.
+
+    The one key scheme of every entry point (sweep, table, tune, gain search, simulate):
+    a row's noise depends on its identity only, never on its chunk, block, device or
+    process, and the controllers see the same noise on the same plant and scenario.
+    """
+    return jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), sample_id), scenario_index)
+
+
+def batched(controller: str, config: SimConfig, batch, keys) -> Result:
+    """:func:`simulate` vmapped over rows: the one vmap of the package.
+
+    Args:
+        batch: ``(gains, params, scenario, model)``; every leaf with a leading axis is a
+            column with one entry per row, a 0-d leaf is shared by every row (a runtime
+            scalar rather than a column in every loop fusion).
+        keys: one key per row.
+    """
+    axes = jax.tree_util.tree_map(lambda x: 0 if jnp.ndim(x) else None, batch)
+
+    def one(b, key):
+        gains, params, scenario, model = b
+        return simulate(controller, gains, params, scenario, key, config, model)
+
+    return jax.vmap(one, in_axes=(axes, 0))(batch, keys)
+
+
+def evaluate(controller: str, config: SimConfig, batch, sample_ids, scenario_ids, seed) -> Result:
+    """Rows to results: the batched evaluator that sweep, table, tune and gain search share.
+
+    Pure and traceable (tune differentiates through it); each row's key is
+    :func:`row_key` of ``(seed, sample_id, scenario_index)``.
+    """
+    keys = jax.vmap(lambda s, c: row_key(seed, s, c))(sample_ids, scenario_ids)
+    return batched(controller, config, batch, keys)
+
+
+@functools.partial(jax.jit, static_argnames=("controller", "config"))
+def block_program(controller, config, batch, sample_ids, scenario_ids, seed):
+    """:func:`evaluate` compiled for one block of rows.
+
+    Every row of a sweep is computed by this one program on one fixed block shape, on
+    whichever local device its block was placed. XLA's CPU code rounds differently for
+    different vector shapes, for different loop positions of the same shape, and for a
+    program partitioned over several devices by SPMD (all seen here: float32 RMSEs
+    differing by 1e-5 to 2e-3, amplified by the position quantiser). Placing whole
+    blocks on devices, rather than partitioning one program across them, keeps rows
+    bit-identical whatever the chunk size, device count or process count.
+    """
+    return evaluate(controller, config, batch, sample_ids, scenario_ids, seed)
+
+
+def run_blocks(controller, config, batch, sample_ids, scenario_ids, seed, block, devices=None) -> Result:
+    """:func:`evaluate` on a host-side batch of rows, block by block on the local devices (numpy out).
+
+    Args:
+        controller: "pid", "bsc" or "wfc".
+        config: the runs' SimConfig.
+        batch: ``(gains, params, scenario, model)``; each leaf is a column with one entry per
+            row, or a 0-d array shared by every row. The row count must be a multiple of
+            ``block``.
+        sample_ids, scenario_ids: int32 row identities (they seed each row's noise).
+        seed: the noise seed.
+        block: rows per block program.
+        devices: where the blocks go (default: every local device).
+
+    Blocks go round-robin to the devices; dispatch is asynchronous, so the devices compute
+    concurrently while this loop places the next blocks.
+    """
+    devices = jax.local_devices() if devices is None else devices
+    placements = [jax.sharding.SingleDeviceSharding(d) for d in devices]
+    host = (batch, sample_ids, scenario_ids)
+    n = len(sample_ids)
+    if n % block:
+        raise ValueError(f"rows ({n}) must be a multiple of block ({block})")
+    outs = []
+    for j, b0 in enumerate(range(0, n, block)):
+        part = jax.tree_util.tree_map(lambda x: x[b0:b0 + block] if x.ndim else x, host)
+        part = jax.device_put(part, placements[j % len(placements)])
+        outs.append(block_program(controller, config, *part, seed))
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *outs)
+
+
 @functools.partial(jax.jit, static_argnames=("controller", "config"))
 def _simulate_batch(controller, gains, params, scenario, keys, config, model):
-    model = Model() if model is None else model
-    args = (gains, params, scenario, keys, model)
-    axes = jax.tree_util.tree_map(lambda x: 0 if jnp.ndim(x) > 0 else None, args)
-
-    def one(g, pr, sc, k, md):
-        return simulate(controller, g, pr, sc, k, config, md)
-
-    return jax.vmap(one, in_axes=axes)(*args)
+    return batched(controller, config, (gains, params, scenario, Model() if model is None else model), keys)
 
 
 def simulate_batch(controller, gains, params, scenario, keys, config=SimConfig(), model=None):
-    """:func:`simulate` vmapped over a leading batch axis, jitted.
+    """:func:`simulate` vmapped over a leading batch axis, jitted, with keys of your own.
 
     Every leaf with a leading axis is mapped over it; scalar leaves are shared by the
     whole batch (so a nominal ``model`` or fixed gains need not be broadcast).
     ``keys`` must be batched. The config is passed through :func:`specialise` first.
+    For rows identified by (sample, scenario) use :func:`evaluate` / :func:`run_blocks`.
     """
     return _simulate_batch(controller, gains, params, scenario, keys, specialise(config, params), model)
 

@@ -12,9 +12,12 @@ import pytest
 from ehss_jax import cli
 from ehss_jax.report import build_report
 from ehss_jax.model.scenarios import PAPER_TABLE2
-from ehss_jax.experiments.spec import parse_spec
+from ehss_jax.experiments.spec import SCHEMA_VERSION, parse_spec
 from ehss_jax.experiments.sweep import run_sweep
+from ehss_jax.experiments.gains import paper
+from ehss_jax.experiments.table import table_spec
 from ehss_jax.experiments.tune import run_tune, tune_config
+from ehss_jax.model.params import Scenario, SimConfig
 
 SWEEP = """
 name = "small_{kind}"
@@ -72,8 +75,12 @@ def report(tmp_path_factory):
     tune_spec = parse_spec(SWEEP.format(kind="tune", body=MC).replace('["pid", "bsc", "wfc"]', '["pid"]')
                            + '[tune]\ngains = ["kp", "ki"]\nsteps = 2\neval_every = 1\nvalidation_n = 2\n')
     run_tune(tune_spec, tune_config(tune_spec), d / "tune", log=lambda s: None)
+    # Table 2's kind of dataset (nominal rows, trajectories recorded), short
+    t2 = table_spec(paper()._replace(scenario=Scenario(settle=0.2)), SimConfig(duration=0.6, precision="float32",
+                                                                               substeps=4))
+    run_sweep(t2, d / "paper_table2", quiet=True)
     out = d / "report"
-    build_report([d / "grid", d / "mc", d / "tune"], out, simulate=True)
+    build_report([d / "paper_table2", d / "grid", d / "mc", d / "tune"], out)
     page = Page()
     page.feed((out / "index.html").read_text())
     return d, out, page
@@ -103,10 +110,14 @@ def test_table_numbers_equal_the_data(report):
     for table, col, v in page.cells:
         cells.setdefault((table, col), []).append(v)
     # Table 2: the HTML equals the Parquet written beside it, and the paper's columns equal the paper's
-    t2 = pd.read_parquet(out / "table2_default.parquet")
-    np.testing.assert_allclose(cells[("table2_default", "rmse_mm")], t2["rmse_mm"], rtol=1e-12)
-    paper = [PAPER_TABLE2.get((s, c), (np.nan,) * 5)[2] for s, c in zip(t2["scenario"], t2["controller"])]
-    np.testing.assert_allclose(cells[("table2_default", "paper_rmse_mm")], paper)
+    t2 = pd.read_parquet(out / "table2_paper_table2.parquet")
+    np.testing.assert_allclose(cells[("table2_paper_table2", "rmse_mm")], t2["rmse_mm"], rtol=1e-12)
+    paper_rmse = [PAPER_TABLE2.get((s, c), (np.nan,) * 5)[2] for s, c in zip(t2["scenario"], t2["controller"])]
+    np.testing.assert_allclose(cells[("table2_paper_table2", "paper_rmse_mm")], paper_rmse)
+    # and the Parquet beside the table holds the dataset's own rows
+    src = pd.read_parquet(d / "paper_table2").set_index(["scenario", "controller"])
+    for _, r in t2.iterrows():
+        assert r["rmse_mm"] == src.loc[(r["scenario"], r["controller"]), "rmse_mm"]
     # Monte Carlo: medians and the worst rows against the dataset itself
     df = pd.read_parquet(d / "mc")
     med = [df[(df.controller == c) & ~df.diverged]["rmse_mm"].median() for c in ("pid", "bsc", "wfc")]
@@ -132,7 +143,7 @@ def test_mismatched_or_unknown_inputs_exit_2(tmp_path, report, capsys):
     other = tmp_path / "other"
     other.mkdir()
     pd.DataFrame({"a": [1]}).to_parquet(other / "part-000000.parquet")
-    (other / "_dataset.json").write_text(json.dumps({"schema_version": 1, "name": "x"}))
+    (other / "_dataset.json").write_text(json.dumps({"schema_version": SCHEMA_VERSION, "name": "x"}))
     assert cli.main(["report", str(other), "--out", str(out)]) == 2
     assert "columns missing" in capsys.readouterr().err and not out.exists()
     assert cli.main(["report", str(tmp_path / "nothing"), "--out", str(out)]) == 2
@@ -177,7 +188,7 @@ def test_sobol_section_for_a_saltelli_sweep(tmp_path):
     run_sweep(parse_spec(SWEEP.format(kind="sal", body=body).replace("chunk_size = 12", "chunk_size = 16")),
               tmp_path / "sal", quiet=True)
     out = tmp_path / "rep"
-    build_report([tmp_path / "sal"], out, simulate=False)
+    build_report([tmp_path / "sal"], out)
     html = (out / "index.html").read_text()
     assert "Sobol indices" in html and 'id="sobol_small_sal"' in html
     for name in ("sobol_first_small_sal.png", "sobol_total_small_sal.png"):

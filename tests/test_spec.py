@@ -9,7 +9,8 @@ from scipy import stats
 
 from ehss_jax import cli
 from ehss_jax.experiments.sampling import Distribution, grid_values, unit_design
-from ehss_jax.experiments.spec import SpecError, column_names, load_spec, parse_spec, rows
+from ehss_jax.experiments.spec import SpecError, load_spec, parse_spec
+from ehss_jax.experiments.variations import column_names, rows
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -65,7 +66,7 @@ BAD = {
     "Fs below Fc somewhere": ('[params.friction]\nFc = { values = [10.0, 100.0] }', "Fs_ratio"),
     "Fs and Fs_ratio": ('[params.friction]\nFs = 60.0\nFs_ratio = 1.5', "not both"),
     "substeps": ('substeps = 0', "substeps = 0 is out of range"),
-    "precision": ('precision = "float16"', "allowed float32, float64"),
+    "precision": ('precision = "float16"', "allowed: float32, float64"),
 }
 
 

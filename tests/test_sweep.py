@@ -21,7 +21,8 @@ import pytest
 import ehss_jax as E
 import ehss_jax.model.params  # noqa: F401  (E.model.params)
 from ehss_jax import cli
-from ehss_jax.experiments.spec import column_names, parse_spec
+from ehss_jax.experiments.spec import parse_spec
+from ehss_jax.experiments.variations import column_names
 from ehss_jax.experiments.sweep import METRIC_COLUMNS, run_sweep
 
 SPEC = """
@@ -279,7 +280,7 @@ def test_two_processes_with_jax_distributed_equal_one(tmp_path, reference):
 
 
 def test_one_compile_per_controller_for_all_chunks(tmp_path):
-    from ehss_jax.experiments.sweep import _block_program
+    from ehss_jax.simulate import block_program as _block_program
 
     spec = parse_spec(SPEC.format(chunk=4).replace("duration = 0.6", "duration = 0.25"))  # a config of its own
     before = _block_program._cache_size()

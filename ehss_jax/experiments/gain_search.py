@@ -8,7 +8,8 @@ Procedure (one seed, the same budget for each controller):
    Round 2: ``n`` Sobol points in a box of +-``shrink`` decades around the round-1
    winner (clipped to the original box). Total budget ``2n`` candidates.
 3. Each candidate runs all five paper scenarios with ``bench`` sensors, the nominal
-   plant, 8 s, the same noise keys for every candidate (common random numbers).
+   plant, 8 s, with the noise of Table 2's rows (``simulate.row_key(seed, 0, scenario
+   index)``) for every candidate (common random numbers).
 4. Feasible: no divergence and no valve saturation (``sat_frac == 0`` and
    ``u_peak < umax``) in any of the five scenarios.
 5. Objective: RMSE on ``s30_025`` (the paper's first scenario). The winner is the
@@ -25,14 +26,13 @@ import time
 from typing import NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from scipy.stats import qmc
 
 from ..model.params import GAINS_TYPES, SENSOR_PRESETS, Setup, SimConfig
 from .gains import paper
 from ..model.scenarios import SCENARIOS
-from ..simulate import simulate_batch
+from ..simulate import block_program, specialise
 
 
 class Space(NamedTuple):
@@ -65,11 +65,12 @@ def to_gains(controller: str, base, values: dict[str, np.ndarray]):
 def evaluate(controller: str, gains, setup: Setup, config: SimConfig, seed: int = 0):
     """Metrics of a batch of gains on all five scenarios: dict scenario -> Metrics (numpy)."""
     n = np.shape(jax.tree_util.tree_leaves(gains)[0])[0]
+    config = specialise(config, setup.params)
     out = {}
     for i, (sid, sc) in enumerate(SCENARIOS.items()):
-        keys = jax.random.split(jax.random.key(seed * 1000 + i), 1)
-        keys = jnp.broadcast_to(keys, (n,))  # common random numbers across candidates
-        res = simulate_batch(controller, gains, setup.params, sc, keys, config, setup.model)
+        # every candidate is row (sample 0, scenario i): common random numbers, the table's noise
+        ids, cids = np.zeros(n, np.int32), np.full(n, i, np.int32)
+        res = block_program(controller, config, (gains, setup.params, sc, setup.model), ids, cids, seed)
         out[sid] = jax.tree_util.tree_map(np.asarray, res.metrics)
     return out
 

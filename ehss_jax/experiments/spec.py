@@ -29,32 +29,15 @@ import numpy as np
 
 from ..model.controllers import NAMES as CONTROLLER_NAMES
 from .gains import parse_gains, read_gains_file
-from ..model.params import (FIELDS, GAINS_TYPES, SENSOR_PRESETS, Model, ParamError, Scenario, Setup, check_setup,
-                     check_value, flatten, suggest)
-from .sampling import DESIGNS, DIST_ARGS, DISTRIBUTIONS, Distribution, grid_values, unit_design
+from ..model.params import GAINS_TYPES, SENSOR_PRESETS, ParamError, Scenario, check_setup, check_value, suggest
+from . import schema
+from .schema import FIELD_PATHS, MAX_ROWS, PARAM_GROUPS, RATIO_FIELD, Key, SpecError, check, check_table, unknown
+from .variations import plant_samples, rows, setup_from_columns
+from .sampling import DESIGNS, DIST_ARGS, DISTRIBUTIONS, Distribution, grid_values
 from ..model.scenarios import SCENARIOS
 
-SCHEMA_VERSION = 1
-
-# Groups a spec may set or vary, in column order.
-PARAM_GROUPS = ("plant", "friction", "load", "sensors", "scenario", "model.plant", "model.friction")
-# Virtual field: friction.Fs = friction.Fc * friction.Fs_ratio (keeps Fs >= Fc by construction).
-RATIO_FIELD = "friction.Fs_ratio"
-
-TOP_KEYS = {
-    "name": str, "description": str, "seed": int, "precision": str, "duration": float, "settle": float,
-    "rate": float, "substeps": int, "chunk_size": int, "block": int, "out": str, "rmse_spec_mm": float, "sensors": str,
-    "controllers": list, "scenarios": list, "gains_file": str, "gains": dict, "sampling": dict, "params": dict,
-    "maps": list, "tune": dict,
-}
-SAMPLING_KEYS = {"design": str, "n": int}
+SCHEMA_VERSION = 2  # 2: theta bound metrics, record_every and _trajectories/
 GRID_KINDS = ("values", "linspace", "logspace")
-MAX_CHUNK = 1 << 20
-MAX_ROWS = 1 << 31
-
-
-class SpecError(ValueError):
-    """A sweep specification is invalid; the message names the field and what is allowed."""
 
 
 @dataclass
@@ -67,6 +50,7 @@ class Spec:
     settle: float = 1.0
     rate: float = 1000.0
     substeps: int = 10
+    record_every: int = 0  # record a trajectory point every this many samples (0: none)
     chunk_size: int = 4096
     block: int = 2048  # rows computed together in one vector shape (results depend on it at float rounding)
     out: str | None = None
@@ -115,7 +99,7 @@ class Spec:
         return {
             "schema_version": SCHEMA_VERSION, "name": self.name, "seed": self.seed, "precision": self.precision,
             "duration": self.duration, "settle": self.settle, "rate": self.rate, "substeps": self.substeps,
-            "sensors": self.sensors, "controllers": self.controllers, "block": self.block,
+            "record_every": self.record_every, "sensors": self.sensors, "controllers": self.controllers, "block": self.block,
             "gains": {c: {k: float(v) for k, v in self.gains[c]._asdict().items()} for c in self.controllers},
             "scenarios": [[sid, {k: float(v) for k, v in sc._asdict().items()}] for sid, sc in self.scenarios],
             "fixed": self.fixed,
@@ -135,50 +119,22 @@ class Spec:
         lam = self.fixed.get("friction.lam", FrictionParams().lam)
         exponent = 2.0 if "friction.lam" not in varied and lam == 2.0 else None
         return SimConfig(duration=self.duration, rate=self.rate, substeps=self.substeps, precision=self.precision,
-                         stribeck_exponent=exponent)
+                         record_every=self.record_every, stribeck_exponent=exponent)
 
 
 # --- parsing ---------------------------------------------------------------------
 
 
-def _type_name(t) -> str:
-    return {str: "a string", int: "an integer", float: "a number", list: "a list", dict: "a table"}[t]
-
-
+# thin forms of the schema's check for the structured tables ([params], [[maps]], scenarios)
 def _check_type(where: str, value, t):
-    if t is float:
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-    elif t is int:
-        ok = isinstance(value, int) and not isinstance(value, bool)
-    else:
-        ok = isinstance(value, t)
-    if not ok:
-        raise SpecError(f"{where}: expected {_type_name(t)}, got {type(value).__name__} {value!r}")
-    return float(value) if t is float else value
-
-
-def _unknown(where: str, key: str, allowed) -> SpecError:
-    allowed = sorted(allowed)
-    return SpecError(f"{where}: unknown key '{key}'{suggest(key, allowed)}; allowed: {', '.join(allowed)}")
+    return check(where, value, Key(t))
 
 
 def _range(where, value, lo=None, hi=None, lo_open=False):
-    if (lo is not None and (value <= lo if lo_open else value < lo)) or (hi is not None and value > hi):
-        lo_t = "-inf" if lo is None else f"{lo:g}"
-        hi_t = "inf" if hi is None else f"{hi:g}"
-        raise SpecError(f"{where} = {value!r} is out of range: allowed {'(' if lo_open else '['}{lo_t}, {hi_t}]")
+    check(where, value, Key(int if isinstance(value, int) and not isinstance(value, bool) else float, lo, hi, lo_open))
 
 
-def _field_paths() -> dict[str, object]:
-    paths = {}
-    for g in PARAM_GROUPS:
-        for name, spec in FIELDS[g].items():
-            paths[f"{g}.{name}"] = spec
-    paths[RATIO_FIELD] = None
-    return paths
-
-
-FIELD_PATHS = _field_paths()
+_unknown = unknown
 
 
 def _flatten_params(tree: dict, prefix: str = "params", root: str = "params") -> dict[str, object]:
@@ -328,7 +284,8 @@ def _parse_scenarios(items) -> list:
     return out
 
 
-def parse_spec(text: str, source: str = "spec", overrides: dict | None = None, base_dir: Path | None = None) -> Spec:
+def parse_spec(text: str, source: str = "spec", overrides: dict | None = None, base_dir: Path | None = None,
+               gains_files=()) -> Spec:
     """Parse and validate a spec.
 
     Args:
@@ -337,6 +294,7 @@ def parse_spec(text: str, source: str = "spec", overrides: dict | None = None, b
         overrides: top-level keys to replace after parsing (the CLI's flags), e.g.
             ``{"chunk_size": 1024, "precision": "float64", "out": "DIR"}``.
         base_dir: directory relative paths (gains files) are resolved against.
+        gains_files: gains files applied after the spec's own gains (the CLI's ``--gains``).
 
     Raises:
         SpecError: naming the first offending field and the allowed values.
@@ -347,9 +305,9 @@ def parse_spec(text: str, source: str = "spec", overrides: dict | None = None, b
         raise SpecError(f"{source}: not valid TOML: {exc}") from None
     raw = {**raw, **{k: v for k, v in (overrides or {}).items() if v is not None}}
     for key in raw:
-        if key not in TOP_KEYS:
-            raise _unknown(source, key, TOP_KEYS)
-    values = {k: _check_type(k, v, TOP_KEYS[k]) for k, v in raw.items()}
+        if key not in schema.SPEC:
+            raise _unknown(source, key, schema.SPEC)
+    values = check_table("", raw, schema.SPEC)  # types, ranges and choices of every top-level setting
     if "name" not in values:
         raise SpecError(f"{source}: 'name' is required")
     name = values["name"]
@@ -359,31 +317,19 @@ def parse_spec(text: str, source: str = "spec", overrides: dict | None = None, b
     for k in ("description", "out", "sensors"):
         if k in values:
             setattr(spec, k, values[k])
-    if "seed" in values:
-        _range("seed", values["seed"], 0, 2**31 - 1)
-        spec.seed = values["seed"]
-    if "precision" in values:
-        if values["precision"] not in ("float32", "float64"):
-            raise SpecError(f"precision = {values['precision']!r}: allowed float32, float64")
-        spec.precision = values["precision"]
-    for k, lo, hi, open_ in (("duration", 0.0, 3600.0, True), ("settle", 0.0, None, False),
-                             ("rate", 0.0, 1e6, True), ("rmse_spec_mm", 0.0, None, True)):
+    for k in ("seed", "precision", "duration", "settle", "rate", "rmse_spec_mm", "substeps", "block", "chunk_size"):
         if k in values:
-            _range(k, values[k], lo, hi, lo_open=open_)
             setattr(spec, k, values[k])
     if spec.settle >= spec.duration:
         raise SpecError(f"settle = {spec.settle:g} s must be shorter than duration = {spec.duration:g} s")
-    if "substeps" in values:
-        _range("substeps", values["substeps"], 1, 1000)
-        spec.substeps = values["substeps"]
-    if round(spec.duration * spec.rate) < 1:
+    n_steps = int(round(spec.duration * spec.rate))
+    if n_steps < 1:
         raise SpecError("duration * rate gives no control sample")
-    if "block" in values:
-        _range("block", values["block"], 1, 1 << 16)
-        spec.block = values["block"]
-    if "chunk_size" in values:
-        _range("chunk_size", values["chunk_size"], 1, MAX_CHUNK)
-        spec.chunk_size = values["chunk_size"]
+    if "record_every" in values:
+        if values["record_every"] and n_steps % values["record_every"]:
+            raise SpecError(f"record_every = {values['record_every']} must divide the {n_steps} samples "
+                            "(duration * rate)")
+        spec.record_every = values["record_every"]
     if spec.chunk_size % spec.block:
         raise SpecError(f"chunk_size = {spec.chunk_size} does not fit block = {spec.block}: "
                         f"use a multiple of {spec.block}")
@@ -416,17 +362,16 @@ def parse_spec(text: str, source: str = "spec", overrides: dict | None = None, b
         if "gains" in values:
             for c, f in parse_gains(values["gains"], source="gains").items():
                 gains[c] = gains[c]._replace(**f)
+        for path in gains_files:
+            for c, f in read_gains_file(path).items():
+                gains[c] = gains[c]._replace(**f)
     except ParamError as exc:
         raise SpecError(str(exc)) from None
     spec.gains = {c: gains[c] for c in spec.controllers}
 
     spec.scenarios = _parse_scenarios(values.get("scenarios", ["s30_025"]))
 
-    sampling = values.get("sampling", {})
-    for k, v in sampling.items():
-        if k not in SAMPLING_KEYS:
-            raise _unknown("sampling", k, SAMPLING_KEYS)
-        _check_type(f"sampling.{k}", v, SAMPLING_KEYS[k])
+    sampling = check_table("sampling", values.get("sampling", {}), schema.SAMPLING)
     spec.design = sampling.get("design", "sobol")
     if spec.design not in DESIGNS:
         raise SpecError(f"sampling.design = {spec.design!r}: unknown design{suggest(spec.design, DESIGNS)}; "
@@ -443,7 +388,6 @@ def parse_spec(text: str, source: str = "spec", overrides: dict | None = None, b
     if spec.dists:
         if "n" not in sampling:
             raise SpecError("sampling.n: required when a parameter has a distribution")
-        _range("sampling.n", sampling["n"], 1, MAX_ROWS)
         # a Saltelli design takes n base points and evaluates n * (d + 2) plants
         spec.n_samples = sampling["n"] * (len(spec.dists) + 2 if spec.design == "saltelli" else 1)
     elif "n" in sampling:
@@ -487,121 +431,17 @@ def _parse_maps(items, spec: Spec, params: dict) -> None:
         spec.maps.append((name, grids))
 
 
-def load_spec(path, overrides: dict | None = None) -> Spec:
+def load_spec(path, overrides: dict | None = None, gains_files=()) -> Spec:
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise SpecError(f"spec file '{path}' does not exist") from None
-    return parse_spec(text, source=str(path), overrides=overrides, base_dir=path.parent)
-
-
-# --- the variation table ------------------------------------------------------------
-
-
-def base_setup(spec: Spec) -> Setup:
-    return Setup(sensors=SENSOR_PRESETS[spec.sensors])
-
-
-def column_names(spec: Spec) -> list[str]:
-    """Parameter columns, in a fixed order: every field of every group, then the gains."""
-    cols = [p for p in FIELD_PATHS if p != RATIO_FIELD]
-    if any(p == RATIO_FIELD for p, _ in spec.dists) or RATIO_FIELD in spec.fixed or \
-            any(p == RATIO_FIELD for _, g in spec.blocks for p, _, _ in g):
-        cols.append(RATIO_FIELD)
-    for c in spec.controllers:
-        cols += [f"{c}.{k}" for k in GAINS_TYPES[c]._fields]
-    return cols
-
-
-def shared_columns(spec: Spec) -> set[str]:
-    """Parameter columns that hold one value on every row of any one controller.
-
-    Decided from the spec's structure (never from the values of a chunk), so a row is
-    computed by the same program however the rows are chunked: the sweep passes these
-    as one shared runtime scalar per block instead of a column per row.
-    """
-    varied = {p for _, g in spec.blocks for p, _, _ in g} | {p for p, _ in spec.dists}
-    if RATIO_FIELD in varied:
-        varied.add("friction.Fs")
-    for k in Scenario._fields:
-        if len({float(getattr(sc, k)) for _, sc in spec.scenarios}) > 1:
-            varied.add(f"scenario.{k}")
-    return {c for c in column_names(spec) if c not in varied and c != RATIO_FIELD}
-
-
-def plant_samples(spec: Spec) -> np.ndarray:
-    """(n_samples, n_dists) values of the distributed parameters (host, once per spec)."""
-    u = unit_design(spec.design, spec.n_samples, len(spec.dists), spec.seed)
-    return np.stack([d.ppf(u[:, j]) for j, (_, d) in enumerate(spec.dists)], axis=1) if spec.dists \
-        else np.zeros((spec.n_samples, 0))
-
-
-def rows(spec: Spec, start: int, stop: int, samples: np.ndarray | None = None) -> dict[str, np.ndarray]:
-    """Columns of rows [start, stop) of the variation table (ids and every parameter value).
-
-    Args:
-        samples: the output of :func:`plant_samples` (computed if None).
-    """
-    samples = plant_samples(spec) if samples is None else samples
-    r = np.arange(start, stop, dtype=np.int64)
-    n_scen = len(spec.scenarios)
-    ci, si, gi, ki = np.unravel_index(r, (len(spec.controllers), n_scen, spec.n_grid, spec.n_samples))
-    n = len(r)
-    base = flatten(base_setup(spec))
-    cols: dict[str, np.ndarray] = {}
-    for p in FIELD_PATHS:
-        if p != RATIO_FIELD:
-            cols[p] = np.full(n, float(base[p]))
-    for k in Scenario._fields:  # the listed scenarios first, then any [params.scenario]
-        vals = np.array([float(getattr(sc, k)) for _, sc in spec.scenarios])
-        cols[f"scenario.{k}"] = vals[si]
-    cols["scenario.settle"] = np.full(n, spec.settle)
-    for p, v in spec.fixed.items():
-        cols[p] = np.full(n, v)
-    starts = np.cumsum([0] + spec.block_sizes)
-    bi = np.searchsorted(starts, gi, side="right") - 1
-    for b, (_, grids) in enumerate(spec.blocks):
-        sel = bi == b
-        if not grids or not sel.any():
-            continue
-        local = np.unravel_index(gi[sel] - starts[b], [len(v) for _, _, v in grids])
-        for (p, _, vals), ix in zip(grids, local):
-            cols[p] = cols[p].copy() if p in cols else np.full(n, np.nan)
-            cols[p][sel] = vals[ix]
-    for j, (p, _) in enumerate(spec.dists):
-        cols[p] = samples[ki, j]
-    if RATIO_FIELD in cols:  # rows of a map that does not vary the ratio keep their Fs
-        ratio = cols[RATIO_FIELD]
-        cols["friction.Fs"] = np.where(np.isnan(ratio), cols["friction.Fs"], cols["friction.Fc"] * ratio)
-    for c in spec.controllers:
-        for k, v in spec.gains[c]._asdict().items():
-            cols[f"{c}.{k}"] = np.where(ci == spec.controllers.index(c), float(v), np.nan)
-    ids = {
-        "variation_id": r,
-        "sample_id": gi * spec.n_samples + ki,
-        "scenario_index": si.astype(np.int64),
-        "controller": np.array(spec.controllers, dtype=object)[ci],
-        "scenario": np.array([sid for sid, _ in spec.scenarios], dtype=object)[si],
-    }
-    if spec.maps:
-        ids["map"] = np.array([name for name, _ in spec.maps], dtype=object)[bi]
-    return {**ids, **{p: cols[p] for p in column_names(spec)}}
-
-
-def setup_from_columns(cols: dict[str, np.ndarray], controller: str) -> Setup:
-    """Batched :class:`Setup` (one leading axis) from the columns of :func:`rows`."""
-    def group(tp, prefix):
-        return tp(**{k: cols[f"{prefix}.{k}"] for k in tp._fields})
-
-    from ..model.params import FrictionParams, LoadParams, PlantParams, SensorParams
-
-    setup = Setup(
-        plant=group(PlantParams, "plant"), friction=group(FrictionParams, "friction"), load=group(LoadParams, "load"),
-        sensors=group(SensorParams, "sensors"), scenario=group(Scenario, "scenario"),
-        model=Model(group(PlantParams, "model.plant"), group(FrictionParams, "model.friction")),
-    )
-    return setup._replace(**{controller: group(GAINS_TYPES[controller], controller)})
+    except IsADirectoryError:
+        raise SpecError(f"spec file '{path}' is a directory, not a TOML file") from None
+    except UnicodeDecodeError as exc:
+        raise SpecError(f"spec file '{path}' is not UTF-8 text (byte {exc.start}): a spec is a TOML file") from None
+    return parse_spec(text, source=str(path), overrides=overrides, base_dir=path.parent, gains_files=gains_files)
 
 
 def _check_cross_fields(spec: Spec) -> None:

@@ -6,6 +6,9 @@ Layout of a dataset directory::
     part-000000.parquet    one file per chunk, written to a hidden temporary name,
     part-000001.parquet    fsynced, then renamed: a part either exists whole or not at all
     _manifest.json         derived from the parts present (rewritten after every run)
+    _trajectories/         when the spec records them: part-NNNNNN.parquet per chunk, long
+                           format (variation_id, controller, scenario, t, x1d, y, e, u, ...),
+                           written before the chunk's part, so a part implies its trajectories
 
 Files starting with ``_`` or ``.`` are ignored by pyarrow/pandas dataset discovery, so
 ``pandas.read_parquet(DIR)``, ``pyarrow.dataset.dataset(DIR)`` and DuckDB's
@@ -26,6 +29,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 DATASET_FILE = "_dataset.json"
+TRAJ_DIR = "_trajectories"
 MANIFEST_FILE = "_manifest.json"
 PART_RE = re.compile(r"^part-(\d{6,})\.parquet$")
 
@@ -84,6 +88,26 @@ def write_part(out_dir: Path, chunk: int, table: pa.Table, tag: str = "") -> Pat
     return write_table_atomic(out_dir / part_name(chunk), table, tag)
 
 
+def write_trajectories(out_dir: Path, chunk: int, table: pa.Table, tag: str = "") -> Path:
+    """Write one chunk's recorded trajectories atomically under ``_trajectories/``."""
+    d = out_dir / TRAJ_DIR
+    d.mkdir(exist_ok=True)
+    return write_table_atomic(d / part_name(chunk), table, tag)
+
+
+def read_trajectories(out_dir: Path, variation_ids=None):
+    """The recorded trajectories of a dataset as a pandas DataFrame (None when none were recorded)."""
+    import pandas as pd
+    import pyarrow.dataset as ds
+
+    d = Path(out_dir) / TRAJ_DIR
+    if not d.is_dir() or not any(PART_RE.match(p.name) for p in d.iterdir()):
+        return None
+    dset = ds.dataset(d, format="parquet")
+    filt = None if variation_ids is None else ds.field("variation_id").isin(list(map(int, variation_ids)))
+    return dset.to_table(filter=filt).to_pandas() if filt is not None else pd.read_parquet(d)
+
+
 def finished_chunks(out_dir: Path) -> set[int]:
     if not out_dir.is_dir():
         return set()
@@ -133,15 +157,17 @@ def prepare(out_dir: Path, identity: dict, overwrite: bool, clear: bool = True) 
 
 def clear_dataset(out_dir: Path) -> None:
     """Remove the files a dataset consists of (parts, temporaries, identity, manifest) and nothing else."""
-    for p in out_dir.iterdir():
-        if PART_RE.match(p.name) or p.name in (DATASET_FILE, MANIFEST_FILE) or \
-                (p.name.startswith(".part-") and p.name.endswith(".tmp")):
-            p.unlink()
+    traj = out_dir / TRAJ_DIR
+    for d in (out_dir, traj) if traj.is_dir() else (out_dir,):
+        for p in d.iterdir():
+            if PART_RE.match(p.name) or p.name in (DATASET_FILE, MANIFEST_FILE) or \
+                    (p.name.startswith(".part-") and p.name.endswith(".tmp")):
+                p.unlink()
 
 
 def remove_stale_temporaries(out_dir: Path, tag: str) -> None:
     """Temporaries this process tag left when killed (other processes' ones are theirs)."""
-    for p in out_dir.glob(f".part-*.{tag}*.tmp"):
+    for p in [*out_dir.glob(f".part-*.{tag}*.tmp"), *out_dir.glob(f"{TRAJ_DIR}/.part-*.{tag}*.tmp")]:
         p.unlink(missing_ok=True)
 
 

@@ -22,7 +22,6 @@ Execution model:
 
 from __future__ import annotations
 
-import functools
 import json
 import math
 import os
@@ -39,8 +38,9 @@ import pyarrow as pa
 from .._version import __version__
 from . import store
 from ..model.metrics import Metrics
-from ..simulate import simulate
-from .spec import SCHEMA_VERSION, Spec, column_names, plant_samples, rows, setup_from_columns, shared_columns
+from ..simulate import TRAJ_FIELDS, run_blocks
+from .spec import SCHEMA_VERSION, Spec
+from .variations import column_names, plant_samples, rows, setup_from_columns, shared_columns
 
 METRIC_COLUMNS = tuple(Metrics._fields)
 ID_COLUMNS = ("variation_id", "sample_id", "scenario_index", "controller", "scenario", "map")
@@ -79,58 +79,27 @@ def identity(spec: Spec, chunk_size: int) -> dict:
     }
 
 
-@functools.partial(jax.jit, static_argnames=("controller", "config"))
-def _block_program(controller, config, batch, sample_ids, scen_ids, seed):
-    """Metrics of one block of rows; ``batch = (gains, params, scenario, model)``, one leading row axis.
+def compute_chunk(spec: Spec, chunk: Chunk, samples: np.ndarray, shared: set, devices=None):
+    """Simulate one chunk of the variation table: the path every spec-driven entry point takes.
 
-    Every row of a sweep is computed by this one program on one fixed block shape, on
-    whichever local device its block was placed. XLA's CPU code rounds differently for
-    different vector shapes, for different loop positions of the same shape, and for a
-    program partitioned over several devices by SPMD (all seen here: float32 RMSEs
-    differing by 1e-5 to 2e-3, amplified by the position quantiser). Placing whole
-    blocks on devices, rather than partitioning one program across them, keeps rows
-    bit-identical whatever the chunk size, device count or process count.
+    Returns:
+        (cols, used, metrics, trajectory): the chunk's columns (:func:`rows`), the parameter
+        values the runs used (cast to the run precision), the metrics (numpy, padding
+        dropped) and the recorded trajectories ``(rows, points, len(TRAJ_FIELDS))`` or None.
     """
-
-    def one(b, sid, cid):
-        gains, params, scenario, model = b
-        key = jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), sid), cid)
-        return simulate(controller, gains, params, scenario, key, config, model).metrics
-
-    # 0-d leaves are shared by the block: a runtime scalar, not a column in every loop fusion
-    axes = jax.tree_util.tree_map(lambda x: 0 if x.ndim else None, batch)
-    return jax.vmap(one, in_axes=(axes, 0, 0))(batch, sample_ids, scen_ids)
-
-
-def run_blocks(controller, config, batch, sample_ids, scen_ids, seed, block, devices=None) -> Metrics:
-    """Metrics (numpy) of a host-side batch of rows, computed block by block on the local devices.
-
-    Args:
-        controller: "pid", "bsc" or "wfc".
-        config: the runs' SimConfig.
-        batch: ``(gains, params, scenario, model)``; each leaf is a column with one entry per
-            row, or a 0-d array shared by every row. The row count must be a multiple of
-            ``block``.
-        sample_ids, scen_ids: int32 row identities (they seed each row's noise).
-        seed: the sweep seed.
-        block: rows per block program.
-        devices: where the blocks go (default: every local device).
-
-    Blocks go round-robin to the devices; dispatch is asynchronous, so the devices compute
-    concurrently while this loop places the next blocks.
-    """
-    devices = jax.local_devices() if devices is None else devices
-    placements = [jax.sharding.SingleDeviceSharding(d) for d in devices]
-    host = (batch, sample_ids, scen_ids)
-    n = len(sample_ids)
-    if n % block:
-        raise ValueError(f"rows ({n}) must be a multiple of block ({block})")
-    outs = []
-    for j, b0 in enumerate(range(0, n, block)):
-        part = jax.tree_util.tree_map(lambda x: x[b0:b0 + block] if x.ndim else x, host)
-        part = jax.device_put(part, placements[j % len(placements)])
-        outs.append(_block_program(controller, config, *part, seed))
-    return jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *outs)
+    cols = rows(spec, chunk.start, chunk.stop, samples)
+    n_real = chunk.stop - chunk.start
+    dtype = np.float64 if spec.precision == "float64" else np.float32
+    params = {k: _pad(v, spec.chunk_size) for k, v in cols.items() if k not in ID_COLUMNS}
+    used = {k: v.astype(dtype) for k, v in params.items()}
+    setup = setup_from_columns({k: v[0] if k in shared else v for k, v in used.items()}, chunk.controller)
+    batch = (setup.gains(chunk.controller), setup.params, setup.scenario, setup.model)
+    res = run_blocks(chunk.controller, spec.config(), batch,
+                     _pad(cols["sample_id"], spec.chunk_size).astype(np.int32),
+                     _pad(cols["scenario_index"], spec.chunk_size).astype(np.int32), spec.seed, spec.block, devices)
+    metrics = {k: v[:n_real] for k, v in res.metrics._asdict().items()}
+    traj = None if res.trajectory is None else res.trajectory[:n_real]
+    return cols, {k: v[:n_real] for k, v in used.items()}, metrics, traj
 
 
 def check_fit(spec: Spec, n_devices: int) -> None:
@@ -141,6 +110,8 @@ def check_fit(spec: Spec, n_devices: int) -> None:
     """
     # parameter and metric columns, float64, about four live copies (columns, cast, blocks, table)
     need = spec.chunk_size * (len(column_names(spec)) + len(METRIC_COLUMNS) + 8) * 8 * 4
+    if spec.record_every:  # trajectories: the program's output, the numpy copy and the long table
+        need += spec.chunk_size * (spec.config().n_steps // spec.record_every) * (len(TRAJ_FIELDS) + 3) * 8 * 3
     try:
         avail = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     except (ValueError, OSError, AttributeError):
@@ -207,8 +178,6 @@ def run_sweep(spec: Spec, out_dir: Path | None = None, overwrite: bool = False, 
     rows_mine = sum(c.stop - c.start for c in mine)
     rows_done = rows_mine - sum(c.stop - c.start for c in todo)
 
-    config = spec.config()
-    dtype = np.float64 if spec.precision == "float64" else np.float32
     samples = plant_samples(spec)
     shared = shared_columns(spec)
     meta_common = {
@@ -225,20 +194,13 @@ def run_sweep(spec: Spec, out_dir: Path | None = None, overwrite: bool = False, 
     compile_s, sim_rows, interrupted = {}, 0, False
     with _Interrupt() as intr:
         for c in todo:
-            cols = rows(spec, c.start, c.stop, samples)
-            n_real = c.stop - c.start
-            params = {k: _pad(v, chunk_size) for k, v in cols.items() if k not in ID_COLUMNS}
-            # the values the run actually uses (cast to the run's precision)
-            used = {k: v.astype(dtype) for k, v in params.items()}
-            setup = setup_from_columns({k: v[0] if k in shared else v for k, v in used.items()}, c.controller)
-            host = ((setup.gains(c.controller), setup.params, setup.scenario, setup.model),
-                    _pad(cols["sample_id"], chunk_size).astype(np.int32),
-                    _pad(cols["scenario_index"], chunk_size).astype(np.int32))
             tc = time.perf_counter()
-            out = run_blocks(c.controller, config, *host, spec.seed, spec.block, devices)
-            metrics = {k: v[:n_real] for k, v in out._asdict().items()}
+            cols, used, metrics, traj = compute_chunk(spec, c, samples, shared, devices)
+            n_real = c.stop - c.start
             if c.controller not in compile_s:
                 compile_s[c.controller] = time.perf_counter() - tc  # first chunk: compile + run
+            if traj is not None:  # before the part: a part present means its trajectories are too
+                store.write_trajectories(out_dir, c.index, trajectory_table(cols, traj, spec), tag)
             table = _arrow_table(cols, used, metrics, n_real, meta_common, c)
             store.write_part(out_dir, c.index, table, tag)
             sim_rows += n_real
@@ -276,14 +238,28 @@ def _arrow_table(cols, used, metrics, n_real, meta_common, chunk: Chunk) -> pa.T
     if "map" in cols:
         arrays["map"] = pa.array(cols["map"].astype(str), pa.string())
     for k, v in used.items():
-        arrays[k] = pa.array(v[:n_real].astype(np.float64), pa.float64())
+        arrays[k] = pa.array(v.astype(np.float64), pa.float64())
     for k in METRIC_COLUMNS:
         v = metrics[k]
-        arrays[k] = pa.array(v.astype(bool), pa.bool_()) if k == "diverged" else \
+        arrays[k] = pa.array(v.astype(bool), pa.bool_()) if k in ("diverged", "theta_at_bound") else \
             pa.array(v.astype(np.float64), pa.float64())
     table = pa.table(arrays)
     meta = {**meta_common, "chunk": chunk.index, "controller": chunk.controller, "rows": [chunk.start, chunk.stop]}
     return table.replace_schema_metadata({b"ehss": json.dumps(meta).encode()})
+
+
+def trajectory_table(cols, traj: np.ndarray, spec: Spec) -> pa.Table:
+    """Long-format trajectories of a chunk: one row per (variation, recorded sample)."""
+    n, k, _ = traj.shape
+    arrays = {
+        "variation_id": pa.array(np.repeat(cols["variation_id"], k), pa.int64()),
+        "controller": pa.array(np.repeat(cols["controller"].astype(str), k), pa.string()),
+        "scenario": pa.array(np.repeat(cols["scenario"].astype(str), k), pa.string()),
+    }
+    for j, f in enumerate(TRAJ_FIELDS):
+        arrays[f] = pa.array(traj[:, :, j].reshape(-1).astype(np.float64), pa.float64())
+    meta = {"kind": "trajectories", "spec_hash": spec.hash, "record_every": spec.record_every}
+    return pa.table(arrays).replace_schema_metadata({b"ehss": json.dumps(meta).encode()})
 
 
 def summarize(out_dir: Path, rmse_spec_mm: float) -> list[dict]:

@@ -1,71 +1,109 @@
-"""The paper's Table 2 in simulation: 5 scenarios x 3 controllers in one compiled call."""
+"""The paper's Table 2 in simulation: 5 scenarios x 3 controllers, rows of a sweep spec.
+
+``ehss table`` is the sweep of :func:`table_spec` computed in memory by the sweep's own
+chunk path (:func:`ehss_jax.experiments.sweep.compute_chunk`), so its numbers equal those
+of ``ehss sweep sweeps/paper_table2.toml`` bit for bit (same rows, seed, precision,
+substeps, chunk and block), and the report's Table 2 and tracking figures, which read
+that dataset, show the same runs.
+"""
 
 from __future__ import annotations
 
 import json
 import time
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
 from ..model.controllers import LABELS, NAMES
-from ..model.params import Setup, SimConfig
+from ..model.params import SENSOR_PRESETS, Setup, SimConfig, flatten
 from ..model.scenarios import DESCRIPTIONS, PAPER_COLUMNS, PAPER_TABLE2, SCENARIOS
-from ..simulate import simulate, specialise
+from .schema import PARAM_GROUPS
+from .spec import Spec
 
 METRIC_COLUMNS = ("ptp_mm", "mse_mm2", "rmse_mm", "me_mm", "sigma_mm", "mean_mm", "u_rms", "u_peak", "sat_frac",
                   "diverged")
+# The shape of the table's sweep, as in sweeps/paper_table2.toml: 5 rows per controller in one
+# chunk of 8 (padded), two blocks of 4; trajectories every 5 samples for the report.
+CHUNK, BLOCK, RECORD_EVERY = 8, 4, 5
 
 
-def _table_program(config: SimConfig):
-    @jax.jit
-    def run(setup: Setup, scenarios, keys):
-        out = {}
-        for ctrl in NAMES:
-            def one(sc, k, ctrl=ctrl):
-                return simulate(ctrl, setup.gains(ctrl), setup.params, sc, k, config, setup.model).metrics
+def table_spec(setup: Setup, config: SimConfig = SimConfig(), seed: int = 0, record_every: int = RECORD_EVERY) -> Spec:
+    """The sweep spec of Table 2 for ``setup`` (its gains, parameters and sensors) and ``config``.
 
-            out[ctrl] = jax.vmap(one)(scenarios, keys)
-        return out
+    Every parameter of ``setup`` that differs from the class defaults (with the sensor
+    preset that matches, if any) becomes a fixed value of the spec, as ``--set`` would.
+    """
+    sensors = next((name for name, pr in SENSOR_PRESETS.items() if tuple(map(float, setup.sensors)) ==
+                    tuple(map(float, pr))), "bench")
+    base = flatten(Setup(sensors=SENSOR_PRESETS[sensors]))
+    have = flatten(setup)
+    fixed = {p: float(have[p]) for p in have if p.rpartition(".")[0] in PARAM_GROUPS and
+             not p.startswith("scenario.") and float(have[p]) != float(base[p])}
+    n = config.n_steps
+    rec = record_every if record_every and n % record_every == 0 else 0
+    return Spec(name="paper_table2", text="", seed=seed, precision=config.precision, duration=config.duration,
+                settle=float(setup.scenario.settle), rate=config.rate, substeps=config.substeps, record_every=rec,
+                chunk_size=CHUNK, block=BLOCK, sensors=sensors, controllers=list(NAMES),
+                gains={c: setup.gains(c) for c in NAMES}, scenarios=list(SCENARIOS.items()), fixed=fixed,
+                description="Table 2 of Enyan & Ruiz Paez (2023) in simulation, nominal plant")
 
-    return run
+
+def run_spec_table(spec: Spec, devices=None):
+    """Every row of a small spec, computed in memory: (DataFrame of ids, parameters and metrics, trajectories).
+
+    Trajectories are a long DataFrame as in a dataset's ``_trajectories/`` (None unless recorded).
+    """
+    from .sweep import compute_chunk, plan_chunks, trajectory_table
+    from .variations import plant_samples, shared_columns
+
+    samples, shared = plant_samples(spec), shared_columns(spec)
+    frames, trajs = [], []
+    for c in plan_chunks(spec, spec.chunk_size):
+        cols, used, metrics, traj = compute_chunk(spec, c, samples, shared, devices)
+        ids = {k: cols[k] for k in ("variation_id", "sample_id", "scenario_index", "controller", "scenario")}
+        frames.append(pd.DataFrame({**ids, **used, **metrics}))
+        if traj is not None:
+            trajs.append(trajectory_table(cols, traj, spec).to_pandas())
+    df = pd.concat(frames, ignore_index=True)
+    df["diverged"] = df["diverged"].astype(bool)
+    return df, (pd.concat(trajs, ignore_index=True) if trajs else None)
+
+
+def paper_columns(df: pd.DataFrame) -> pd.DataFrame:
+    """Table 2's view of rows: scenario, description, controller, our metrics and the paper's beside them."""
+    rows = []
+    for _, r in df.iterrows():
+        sid, ctrl = r["scenario"], r["controller"]
+        row = {"scenario": sid, "description": DESCRIPTIONS.get(sid, sid), "controller": ctrl}
+        row.update({c: (bool(r[c]) if c == "diverged" else float(r[c])) for c in METRIC_COLUMNS})
+        paper = PAPER_TABLE2.get((sid, ctrl))
+        for j, c in enumerate(PAPER_COLUMNS):
+            row[f"paper_{c}"] = paper[j] if paper else np.nan
+        rows.append(row)
+    out = pd.DataFrame(rows)
+    # scenario-major order, controllers as listed: the paper's layout
+    order = {s: i for i, s in enumerate(dict.fromkeys(df["scenario"]))}
+    return out.sort_values(["scenario", "controller"], key=lambda col: col.map(order) if col.name == "scenario"
+                           else col.map({c: i for i, c in enumerate(NAMES)}), kind="stable").reset_index(drop=True)
 
 
 def run_table(setup: Setup, config: SimConfig = SimConfig(), seed: int = 0):
     """Simulate every (scenario, controller) pair of Table 2.
 
-    Noise keys depend on the scenario only (the three controllers see the same noise).
+    Noise keys are the sweep's row keys (sample 0, the scenario's index): the three
+    controllers see the same noise.
 
     Returns:
         (DataFrame with one row per pair, our metrics and the paper's, timing dict).
     """
-    ids = list(SCENARIOS)
-    scen = jax.tree_util.tree_map(lambda *xs: np.array(xs, dtype=float), *SCENARIOS.values())
-    base = jax.random.key(seed)
-    keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(len(ids)))
-    run = _table_program(specialise(config, setup.params))
+    import jax
+
     t0 = time.perf_counter()
-    lowered = run.lower(setup, scen, keys)
-    compiled = lowered.compile()
-    t1 = time.perf_counter()
-    out = jax.block_until_ready(compiled(setup, scen, keys))
-    t2 = time.perf_counter()
-    metrics = {ctrl: {k: np.asarray(v) for k, v in out[ctrl]._asdict().items()} for ctrl in NAMES}
-    rows = []
-    for i, sid in enumerate(ids):
-        for ctrl in NAMES:
-            m = metrics[ctrl]
-            row = {"scenario": sid, "description": DESCRIPTIONS[sid], "controller": ctrl}
-            row.update({c: (bool(m[c][i]) if c == "diverged" else float(m[c][i])) for c in METRIC_COLUMNS})
-            paper = PAPER_TABLE2.get((sid, ctrl))
-            for j, c in enumerate(PAPER_COLUMNS):
-                row[f"paper_{c}"] = paper[j] if paper else np.nan
-            rows.append(row)
-    df = pd.DataFrame(rows)
-    timing = {"compile_s": t1 - t0, "run_s": t2 - t1}
-    return df, timing
+    # one device: a row's value does not depend on where its block runs, and 15 rows do not repay
+    # compiling each controller's block program once more per device
+    df, _ = run_spec_table(table_spec(setup, config, seed), devices=jax.local_devices()[:1])
+    return paper_columns(df), {"wall_s": time.perf_counter() - t0}
 
 
 def ordering(df: pd.DataFrame) -> dict[str, bool]:

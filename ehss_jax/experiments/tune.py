@@ -42,21 +42,14 @@ import optax
 from .._version import __version__
 from .gains import write_gains_file
 from ..model.params import FIELDS, GAINS_TYPES, SimConfig, suggest
-from ..simulate import simulate
-from .spec import Spec, SpecError, rows, setup_from_columns
+from ..simulate import evaluate
+from . import schema
+from .schema import Key, SpecError, check, check_table
+from .spec import Spec
+from .variations import rows, setup_from_columns
 from .store import atomic_write_bytes
 
-LOSSES = ("mse", "rmse", "cvar")
-OPTIMIZERS = ("adam", "sgd")
-SCHEDULES = ("constant", "cosine", "exponential")
-MODES = ("forward", "reverse")
-
-TUNE_KEYS = {
-    "gains": list, "init": dict, "bounds": dict, "loss": str, "alpha": float, "effort_weight": float,
-    "saturation_weight": float, "diverge_penalty_mm": float, "optimizer": str, "learning_rate": float,
-    "schedule": str, "steps": int, "clip": float, "validation_n": int, "eval_every": int, "patience": int,
-    "mode": str, "checkpoint_every": int,
-}
+LOSSES, OPTIMIZERS, SCHEDULES, MODES = schema.LOSSES, schema.OPTIMIZERS, schema.SCHEDULES, schema.MODES
 
 
 @dataclass
@@ -88,18 +81,13 @@ def tune_config(spec: Spec) -> TuneConfig:
     Raises:
         SpecError: naming the offending field and the allowed values.
     """
-    from .spec import _check_type, _range, _unknown
-
     if spec.tune is None:
         raise SpecError("a tune spec needs a [tune] table")
     if len(spec.controllers) != 1:
         raise SpecError(f"controllers: a tune spec tunes exactly one controller, got {spec.controllers}")
     ctrl = spec.controllers[0]
     t = spec.tune
-    for k, v in t.items():
-        if k not in TUNE_KEYS:
-            raise _unknown("tune", k, TUNE_KEYS)
-        _check_type(f"tune.{k}", v, TUNE_KEYS[k])
+    t = check_table("tune", t, schema.TUNE)  # types, ranges and choices (schema.TUNE)
     fields = GAINS_TYPES[ctrl]._fields
     names = t.get("gains")
     if not names:
@@ -111,30 +99,14 @@ def tune_config(spec: Spec) -> TuneConfig:
     if len(set(names)) != len(names):
         raise SpecError("tune.gains: a gain is listed twice")
     cfg = TuneConfig(controller=ctrl, gains=list(names))
-    for k in ("loss", "optimizer", "schedule", "mode"):
-        if k in t:
-            allowed = {"loss": LOSSES, "optimizer": OPTIMIZERS, "schedule": SCHEDULES, "mode": MODES}[k]
-            if t[k] not in allowed:
-                raise SpecError(f"tune.{k} = {t[k]!r}{suggest(t[k], allowed)}; allowed: {', '.join(allowed)}")
-            setattr(cfg, k, t[k])
-    for k, lo, hi, lo_open in (("alpha", 0.0, 0.99, False), ("effort_weight", 0.0, None, False),
-                               ("saturation_weight", 0.0, None, False), ("diverge_penalty_mm", 0.0, None, True),
-                               ("learning_rate", 0.0, 10.0, True), ("clip", 0.0, None, True)):
-        if k in t:
-            v = float(t[k])
-            _range(f"tune.{k}", v, lo, hi, lo_open=lo_open)
+    for k, v in t.items():
+        if k not in ("gains", "init", "bounds"):
             setattr(cfg, k, v)
-    for k, lo, hi in (("steps", 1, 100000), ("validation_n", 1, 1 << 20), ("eval_every", 1, 100000),
-                      ("patience", 1, 100000), ("checkpoint_every", 0, 1 << 30)):
-        if k in t:
-            _range(f"tune.{k}", t[k], lo, hi)
-            setattr(cfg, k, t[k])
     base = spec.gains[ctrl]
     for n, v in t.get("init", {}).items():
         if n not in names:
             raise SpecError(f"tune.init.{n}: only tuned gains take an initial value ({', '.join(names)})")
-        v = _check_type(f"tune.init.{n}", v, float)
-        _range(f"tune.init.{n}", v, 0.0, None, lo_open=True)
+        v = check(f"tune.init.{n}", v, Key(float, 0.0, lo_open=True))
         cfg.init[n] = v
     for n in names:
         v0 = cfg.init.get(n, float(getattr(base, n)))
@@ -148,7 +120,7 @@ def tune_config(spec: Spec) -> TuneConfig:
             b = t["bounds"][n]
             if not (isinstance(b, list) and len(b) == 2):
                 raise SpecError(f"tune.bounds.{n}: expected [low, high]")
-            lo, hi = (_check_type(f"tune.bounds.{n}[{i}]", x, float) for i, x in enumerate(b))
+            lo, hi = (check(f"tune.bounds.{n}[{i}]", x, Key(float)) for i, x in enumerate(b))
         if not (lo > 0 and hi > lo):
             raise SpecError(f"tune.bounds.{n} = [{lo:g}, {hi:g}]: need 0 < low < high")
         if hi > spec_f.hi or not lo <= v0 <= hi:
@@ -212,13 +184,7 @@ def make_loss(spec: Spec, cfg: TuneConfig, config: SimConfig):
     def loss(phi, batch):
         setup, sids, cids, seed = batch
         gains = setup.gains(ctrl)._replace(**{n: jnp.exp(phi[i]) for i, n in enumerate(cfg.gains)})
-        axes = jax.tree_util.tree_map(lambda x: 0 if jnp.ndim(x) > 0 else None, gains)
-
-        def one(g, prm, sc, md, sid, cid):
-            key = jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), sid), cid)
-            return simulate(ctrl, g, prm, sc, key, config, md).metrics
-
-        m = jax.vmap(one, in_axes=(axes, 0, 0, 0, 0, 0))(gains, setup.params, setup.scenario, setup.model, sids, cids)
+        m = evaluate(ctrl, config, (gains, setup.params, setup.scenario, setup.model), sids, cids, seed).metrics
         div = m.diverged
         r = jnp.where(div, cfg.diverge_penalty_mm, m.rmse_mm)
         base = _aggregate(r, cfg)

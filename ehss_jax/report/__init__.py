@@ -3,7 +3,7 @@
 ``build_report(inputs, out_dir)`` accepts any dataset directory the sweep engine writes
 (``_dataset.json`` + parts) and any tuning output directory (``summary.json`` +
 ``history.parquet``). Sections appear when their data does: Table 2 beside the paper
-(default and tuned gains), tracking over time, robustness maps of 2-D grids, Monte Carlo
+(from datasets of nominal rows), tracking over time (from recorded trajectories), robustness maps of 2-D grids, Monte Carlo
 distributions and yield, rank-correlation sensitivity, tuning curves, provenance. The
 folder holds ``index.html``, the PNGs and the Parquet files behind its tables; nothing
 is fetched from a network.
@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..model.controllers import LABELS, NAMES
+from ..model.controllers import LABELS
 from ..experiments.spec import SCHEMA_VERSION
 from . import _figures as fig
 
@@ -113,69 +113,61 @@ nav a{margin-right:1em}.tw{overflow-x:auto;max-width:100%}"""
 # --- sections ------------------------------------------------------------------------
 
 
-def _table2_section(out: Path, tuned_gains: dict, simulate: bool) -> str:
-    if not simulate:
-        return ""
-    from ..experiments.gains import apply_gains
-    from ..experiments.gains import paper
-    from ..model.params import SimConfig
-    from ..experiments.table import ordering, run_table
+def is_table(ident: dict) -> bool:
+    """A dataset of nominal rows only (no grid axis, no distribution): Table 2's kind."""
+    return not ident.get("distributions") and not any(b["axes"] for b in ident.get("grid_blocks", [])) and \
+        ident.get("n_samples", 1) == 1
 
-    parts = ['<h2 id="table2">Table 2 in simulation</h2>',
-             "<p>Five paper scenarios, bench sensors, float64, 8 s with metrics after 1 s, nominal plant; "
-             "ours beside the paper's experimental numbers. Verdict per scenario on the paper's claim "
-             "RMSE(PID) &gt; RMSE(BSC) &gt; RMSE(w/FC).</p>"]
-    sets = [("default gains", "table2_default", paper())]
-    if tuned_gains:
-        sets.append(("tuned gains (" + ", ".join(LABELS[c] for c in tuned_gains) + ")", "table2_tuned",
-                     apply_gains(paper(), tuned_gains)))
-    for title, key, setup in sets:
-        df, _ = run_table(setup, SimConfig())
-        df.to_parquet(out / f"{key}.parquet", index=False)
-        verdict = ordering(df)
-        show = df[["scenario", "controller", "ptp_mm", "paper_ptp_mm", "mse_mm2", "paper_mse_mm2", "rmse_mm",
-                   "paper_rmse_mm", "me_mm", "paper_me_mm", "sigma_mm", "paper_sigma_mm"]].copy()
-        show["controller"] = show["controller"].map(LABELS)
-        parts.append(f"<h3>{_e(title)}</h3>" + _table(show, key))
-        parts.append("<ul>" + "".join(
+
+def _label(path: Path, ident: dict) -> str:
+    return ident["name"] if path.name == ident["name"] else f"{ident['name']} ({path.name})"
+
+
+def _table2_section(path: Path, ident: dict, df: pd.DataFrame, out: Path) -> str:
+    from ..experiments.table import ordering, paper_columns
+
+    label = _label(path, ident)
+    key = f"table2_{path.name}"
+    t2 = paper_columns(df)
+    t2.to_parquet(out / f"{key}.parquet", index=False)
+    meta = _part_meta(path)
+    show = t2[["scenario", "controller", "ptp_mm", "paper_ptp_mm", "mse_mm2", "paper_mse_mm2", "rmse_mm",
+               "paper_rmse_mm", "me_mm", "paper_me_mm", "sigma_mm", "paper_sigma_mm"]].copy()
+    show["controller"] = show["controller"].map(LABELS)
+    parts = [f'<h2 id="table2-{_e(path.name)}">Table 2 in simulation: {_e(label)}</h2>',
+             f"<p>The rows of dataset <code>{_e(path)}</code> ({_e(meta.get('precision'))}, seed "
+             f"{_e(meta.get('seed'))}; the same numbers as <code>ehss table</code> with its settings), ours "
+             "beside the paper's experimental numbers.</p>", _table(show, key)]
+    if {"pid", "bsc", "wfc"} <= set(df["controller"]):
+        verdict = ordering(t2)
+        parts.append("<p>The paper's claim RMSE(PID) &gt; RMSE(BSC) &gt; RMSE(w/FC), per scenario:</p><ul>" + "".join(
             f'<li class="{"held" if v else "nothold"}">{_e(s)}: ordering {"holds" if v else "does not hold"}</li>'
             for s, v in verdict.items()) + f"</ul><p>Held in {sum(verdict.values())} of {len(verdict)} scenarios.</p>")
     return "\n".join(parts)
 
 
-def _tracking_section(out: Path, tuned_gains: dict, simulate: bool) -> str:
-    if not simulate:
+def _tracking_section(path: Path, ident: dict, df: pd.DataFrame, out: Path) -> str:
+    from ..experiments.store import read_trajectories
+    from ..model.scenarios import DESCRIPTIONS
+
+    tr = read_trajectories(path)
+    if tr is None:
         return ""
-    import jax
+    figs = []
+    for sid, g in tr.groupby("scenario", sort=False):
+        traj = {c: {f: h[f].to_numpy() for f in ("t", "x1d", "y", "e")} for c, h in g.groupby("controller", sort=False)}
+        figs.append(fig.tracking(traj, f"tracking_{path.name}_{sid}.png", f"{DESCRIPTIONS.get(sid, sid)} ({sid})", out))
+    every = _part_meta(path / "_trajectories").get("record_every")
+    return (f'<h2 id="tracking-{_e(path.name)}">Tracking and error over time: {_e(_label(path, ident))}</h2>'
+            f"<p>The recorded trajectories of the same rows (every {_e(every)} samples; in "
+            f"<code>{_e(path)}/_trajectories/</code>), as in the paper's Figures 2 to 4.</p>"
+            + "".join(_img(f, f"tracking {f[:-4]}") for f in figs))
 
-    from ..experiments.gains import apply_gains
-    from ..experiments.gains import paper
-    from ..model.params import SimConfig
-    from ..model.scenarios import DESCRIPTIONS, SCENARIOS
-    from ..simulate import TRAJ_FIELDS, simulate_batch
 
-    setup = apply_gains(paper(), tuned_gains) if tuned_gains else paper()
-    cfg = SimConfig(record_every=5)
-    ids = list(SCENARIOS)
-    scen = jax.tree_util.tree_map(lambda *xs: np.array(xs, dtype=float), *SCENARIOS.values())
-    keys = jax.random.split(jax.random.key(0), len(ids))
-    frames, figs = [], []
-    traj = {sid: {} for sid in ids}
-    for ctrl in NAMES:
-        res = simulate_batch(ctrl, setup.gains(ctrl), setup.params, scen, keys, cfg, setup.model)
-        arr = np.asarray(res.trajectory)
-        for i, sid in enumerate(ids):
-            d = {f: arr[i, :, j] for j, f in enumerate(TRAJ_FIELDS)}
-            traj[sid][ctrl] = d
-            frames.append(pd.DataFrame({"scenario": sid, "controller": ctrl, **d}))
-    pd.concat(frames).to_parquet(out / "trajectories.parquet", index=False)
-    for sid in ids:
-        figs.append(fig.tracking(traj[sid], sid, DESCRIPTIONS[sid], out))
-    which = "tuned" if tuned_gains else "default"
-    return ('<h2 id="tracking">Tracking and error over time</h2>'
-            f"<p>Recorded trajectories ({which} gains, bench sensors, every 5th sample; the data is in "
-            '<a href="trajectories.parquet">trajectories.parquet</a>), as in the paper\'s Figures 2 to 4.</p>'
-            + "".join(_img(f, f"tracking {f[9:-4]}") for f in figs))
+def _part_meta(path: Path) -> dict:
+    import pyarrow.parquet as pq
+
+    return json.loads(pq.read_schema(sorted(path.glob("part-*.parquet"))[0]).metadata[b"ehss"])
 
 
 def _varied(ident: dict) -> list[tuple[str, str]]:
@@ -354,13 +346,17 @@ def _provenance(sweeps: list, tunes: list) -> str:
     return "".join(parts)
 
 
-def build_report(inputs, out_dir, simulate: bool = True) -> Path:
+def build_report(inputs, out_dir) -> Path:
     """Write ``out_dir/index.html`` and its figures from sweep and tuning directories.
+
+    Nothing is simulated: every number and figure comes from the given results (a Table 2
+    section from each dataset of nominal rows, such as ``sweeps/paper_table2.toml``'s, and
+    tracking figures from the trajectories such a dataset recorded), so the page shows
+    what was computed and rebuilding it takes seconds.
 
     Args:
         inputs: dataset and/or tuning directories.
         out_dir: report folder (created).
-        simulate: also run Table 2 and the recorded trajectories (needs float64 enabled).
 
     Raises:
         ReportError: an input is missing, of another kind, or of a mismatched schema.
@@ -370,23 +366,22 @@ def build_report(inputs, out_dir, simulate: bool = True) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     sweeps = [(p, info) for p, kind, info in classified if kind == "sweep"]
     tunes = [(p, info) for p, kind, info in classified if kind == "tune"]
-    from ..experiments.gains import read_gains_file
-
-    tuned = {}
-    for p, s in tunes:
-        if (p / "gains.json").is_file():
-            tuned.update(read_gains_file(p / "gains.json"))
-    body = [_table2_section(out, tuned, simulate), _tracking_section(out, tuned, simulate)]
+    body = []
     for path, ident in sweeps:
         df = pd.read_parquet(path)
         name = ident["name"]
-        body += [_maps_section(name, df, ident, out), _mc_section(name, df, ident, out),
-                 _sensitivity_section(name, df, ident, out)]
+        if is_table(ident):
+            body += [_table2_section(path, ident, df, out), _tracking_section(path, ident, df, out)]
+        else:
+            body += [_tracking_section(path, ident, df, out), _maps_section(name, df, ident, out),
+                     _mc_section(name, df, ident, out), _sensitivity_section(name, df, ident, out)]
     body += [_tune_section(tunes, out), _provenance(sweeps, tunes)]
     sections = [b for b in body if b]
-    nav = "".join(f'<a href="#{_e(i)}">{_e(t)}</a>' for i, t in (
-        ("table2", "Table 2"), ("tracking", "Tracking"), ("maps", "Maps"), ("tuning", "Tuning"),
-        ("provenance", "Provenance")) if any(f'id="{i}"' in s for s in sections))
+    import re
+
+    # one link per section heading, in page order
+    nav = "".join(f'<a href="#{i}">{t}</a>' for sec in sections
+                  for i, t in re.findall(r'<h2 id="([^"]+)">(.*?)</h2>', sec))
     page = (f"<!doctype html><html lang=en><head><meta charset=utf-8><title>EHSS robustness report</title>"
             f"<style>{CSS}</style></head><body><h1>Electro-hydraulic servo position control: robustness report</h1>"
             f"<nav>{nav}</nav>" + "\n".join(sections) + "</body></html>")

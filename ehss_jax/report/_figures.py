@@ -39,7 +39,7 @@ def _finish(fig, ax, title: str, out: Path, name: str) -> str:
     return _save(fig, out, name)
 
 
-def tracking(traj: dict, scenario: str, title: str, out: Path) -> str:
+def tracking(traj: dict, name: str, title: str, out: Path) -> str:
     """Reference vs position and the error, for the three controllers (the paper's Figures 2-4)."""
     fig, (a, b) = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True)
     first = next(iter(traj.values()))
@@ -54,7 +54,7 @@ def tracking(traj: dict, scenario: str, title: str, out: Path) -> str:
     a.set_title(title)
     for ax in (a, b):
         ax.grid(alpha=0.3)
-    return _save(fig, out, f"tracking_{scenario}.png")
+    return _save(fig, out, name)
 
 
 def heatmap(df: pd.DataFrame, x: tuple, y: tuple, value: str, title: str, name: str, out: Path,

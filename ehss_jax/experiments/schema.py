@@ -1,0 +1,161 @@
+"""The one declarative validator: every setting a sweep spec, a ``[tune]`` table or the CLI takes.
+
+Each setting is a :class:`Key` (type, allowed range or choices, unit, what it means), held in
+the tables :data:`SPEC`, :data:`SAMPLING` and :data:`TUNE`. :func:`check` validates one
+value against its key and :func:`check_table` a whole table (unknown keys get a
+did-you-mean hint); both raise :class:`SpecError` naming the field and what is allowed.
+The spec parser, the tuner and the CLI's flags all go through here, so a setting has one
+range wherever it is given.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+from ..model.params import FIELDS, ParamError, suggest
+
+MAX_CHUNK = 1 << 20
+MAX_ROWS = 1 << 31
+
+
+class SpecError(ValueError):
+    """A sweep specification is invalid; the message names the field and what is allowed."""
+
+
+class Key(NamedTuple):
+    """One setting: its type, allowed values and meaning."""
+
+    type: type
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False  # True: value must be > lo
+    choices: tuple | None = None
+    doc: str = ""
+
+
+_TYPE_NAMES = {str: "a string", int: "an integer", float: "a number", list: "a list", dict: "a table", bool: "true or false"}
+
+
+def allowed(key: Key) -> str:
+    """The allowed values of ``key`` in words, e.g. ``(0, 3600]`` or ``float32, float64``."""
+    if key.choices is not None:
+        return ", ".join(map(str, key.choices))
+    lo = "-inf" if key.lo is None else f"{key.lo:g}"
+    hi = "inf" if key.hi is None else f"{key.hi:g}"
+    return f"{'(' if key.lo_open else '['}{lo}, {hi}{')' if key.hi is None else ']'}"
+
+
+def check(where: str, value, key: Key):
+    """``value`` converted to the key's type, or :class:`SpecError` naming ``where`` and what is allowed."""
+    t = key.type
+    if t is float:
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    elif t is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    else:
+        ok = isinstance(value, t)
+    if not ok:
+        raise SpecError(f"{where}: expected {_TYPE_NAMES[t]}, got {type(value).__name__} {value!r}")
+    if t is float:
+        value = float(value)
+        if not math.isfinite(value):
+            raise SpecError(f"{where} = {value!r} must be finite: allowed {allowed(key)}")
+    if key.choices is not None and value not in key.choices:
+        raise SpecError(f"{where} = {value!r}{suggest(str(value), map(str, key.choices))}; allowed: {allowed(key)}")
+    if t in (int, float):
+        lo_bad = key.lo is not None and (value <= key.lo if key.lo_open else value < key.lo)
+        if lo_bad or (key.hi is not None and value > key.hi):
+            raise SpecError(f"{where} = {value!r} is out of range: allowed {allowed(key)}")
+    return value
+
+
+def unknown(where: str, name: str, names) -> SpecError:
+    names = sorted(names)
+    return SpecError(f"{where}: unknown key '{name}'{suggest(name, names)}; allowed: {', '.join(names)}")
+
+
+def check_table(where: str, table: dict, schema: dict[str, Key]) -> dict[str, Any]:
+    """Every entry of ``table`` checked against ``schema`` (unknown keys refused)."""
+    out = {}
+    for k, v in table.items():
+        if k not in schema:
+            raise unknown(where, k, schema)
+        out[k] = check(f"{where}.{k}" if where else k, v, schema[k])
+    return out
+
+
+def check_flag(flag: str, value, key: Key):
+    """A CLI flag's value against the same key a spec uses (ParamError, so the CLI exits 2 naming the flag)."""
+    try:
+        return check(flag, value, key)
+    except SpecError as exc:
+        raise ParamError(str(exc)) from None
+
+
+PRECISIONS = ("float32", "float64")
+
+# Top level of a sweep spec (the tables inside [params], [[maps]] and scenarios have their own
+# structure; their numbers are checked against ehss_jax.model.params.FIELDS).
+SPEC: dict[str, Key] = {
+    "name": Key(str, doc="dataset name; results/<name>/ unless out is given"),
+    "description": Key(str),
+    "seed": Key(int, 0, 2**31 - 1, doc="noise and sampling seed"),
+    "precision": Key(str, choices=PRECISIONS),
+    "duration": Key(float, 0.0, 3600.0, lo_open=True, doc="simulated time [s]"),
+    "settle": Key(float, 0.0, doc="metrics ignore samples before this time [s]"),
+    "rate": Key(float, 0.0, 1e6, lo_open=True, doc="controller sample rate [Hz]"),
+    "substeps": Key(int, 1, 1000, doc="plant substeps per sample"),
+    "record_every": Key(int, 0, doc="record a trajectory point every this many samples (0: none)"),
+    "chunk_size": Key(int, 1, MAX_CHUNK, doc="rows per chunk (one part file)"),
+    "block": Key(int, 1, 1 << 16, doc="rows computed together in one vector shape"),
+    "out": Key(str, doc="dataset directory"),
+    "rmse_spec_mm": Key(float, 0.0, lo_open=True, doc="RMSE threshold of the yield [mm]"),
+    "sensors": Key(str, doc="sensor preset"),
+    "controllers": Key(list), "scenarios": Key(list), "gains_file": Key(str), "gains": Key(dict),
+    "sampling": Key(dict), "params": Key(dict), "maps": Key(list), "tune": Key(dict),
+}
+
+SAMPLING: dict[str, Key] = {
+    "design": Key(str, doc="sampling design"),
+    "n": Key(int, 1, MAX_ROWS, doc="plant samples (base points for saltelli)"),
+}
+
+LOSSES = ("mse", "rmse", "cvar")
+OPTIMIZERS = ("adam", "sgd")
+SCHEDULES = ("constant", "cosine", "exponential")
+MODES = ("forward", "reverse")
+
+TUNE: dict[str, Key] = {
+    "gains": Key(list, doc="the gains to tune"), "init": Key(dict), "bounds": Key(dict),
+    "loss": Key(str, choices=LOSSES), "alpha": Key(float, 0.0, 0.99, doc="CVaR level"),
+    "effort_weight": Key(float, 0.0), "saturation_weight": Key(float, 0.0),
+    "diverge_penalty_mm": Key(float, 0.0, lo_open=True), "optimizer": Key(str, choices=OPTIMIZERS),
+    "learning_rate": Key(float, 0.0, 10.0, lo_open=True), "schedule": Key(str, choices=SCHEDULES),
+    "steps": Key(int, 1, 100000), "clip": Key(float, 0.0, lo_open=True), "validation_n": Key(int, 1, 1 << 20),
+    "eval_every": Key(int, 1, 100000), "patience": Key(int, 1, 100000), "mode": Key(str, choices=MODES),
+    "checkpoint_every": Key(int, 0, 1 << 30),
+}
+
+# CLI-only settings, with the same kind of key
+CLI: dict[str, Key] = {
+    "record_every": Key(int, 1, doc="trajectory decimation of ehss simulate"),
+    "n": Key(int, 2, doc="candidates per round of ehss search-gains"),
+    "num_processes": Key(int, 1), "chunk_size": SPEC["chunk_size"],
+}
+
+
+# Groups a spec may set or vary, in column order.
+PARAM_GROUPS = ("plant", "friction", "load", "sensors", "scenario", "model.plant", "model.friction")
+# Virtual field: friction.Fs = friction.Fc * friction.Fs_ratio (keeps Fs >= Fc by construction).
+RATIO_FIELD = "friction.Fs_ratio"
+
+
+def _field_paths() -> dict[str, object]:
+    paths = {f"{g}.{name}": fs for g in PARAM_GROUPS for name, fs in FIELDS[g].items()}
+    paths[RATIO_FIELD] = None
+    return paths
+
+
+# every parameter path a spec's [params] may name, with its allowed range (params.FIELDS)
+FIELD_PATHS = _field_paths()
