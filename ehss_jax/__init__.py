@@ -10,7 +10,7 @@ command does).
 """
 
 from ._platform import configure_cpu, enable_x64
-from ._version import __version__
+from ._version import __version__  # noqa: F401  (the package version)
 
 
 from .model.controllers import CONTROLLERS, LABELS

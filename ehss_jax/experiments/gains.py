@@ -20,9 +20,11 @@ DEFAULT_GAINS_RESOURCE = "default_gains.json"
 def read_gains_file(path) -> dict:
     """Parse a gains file into ``{controller: {field: float}}`` (validated)."""
     try:
-        data = json.loads(Path(path).read_text())
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ParamError(f"gains file '{path}' does not exist") from None
+    except (IsADirectoryError, UnicodeDecodeError):
+        raise ParamError(f"gains file '{path}' is not a UTF-8 JSON file") from None
     except json.JSONDecodeError as exc:
         raise ParamError(f"gains file '{path}' is not valid JSON: {exc}") from None
     return parse_gains(data, source=str(path))

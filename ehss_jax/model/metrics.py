@@ -11,9 +11,10 @@ from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 
-# Accumulator layout.
-N, SUM_E2, MEAN, M2, MAX_ABS, MIN_E, MAX_E, SUM_U2, MAX_U, N_SAT = range(10)
-SIZE = 10
+# Accumulator layout: the last four count the samples each adaptive estimate theta^_i spends at a
+# projection bound (w/FC only).
+N, SUM_E2, MEAN, M2, MAX_ABS, MIN_E, MAX_E, SUM_U2, MAX_U, N_SAT, B1, B2, B3, B4 = range(14)
+SIZE = 14
 
 
 class Metrics(NamedTuple):
@@ -31,6 +32,12 @@ class Metrics(NamedTuple):
         sat_frac: fraction of samples with the command beyond saturation [-].
         diverged: True when the state became non-finite or left the stroke.
         t_diverge: time of divergence [s] (NaN if none).
+        th1_bound_frac .. th4_bound_frac: share of the metric window's samples in which the
+            adaptive estimate theta^_i sat at its projection bound (MODEL.md section 3: a
+            per-variation flag of adaptation driven to its bounds); NaN for controllers
+            without estimates (PID, BSC).
+        theta_at_bound: True when some estimate reached a bound in the window (False for
+            controllers without estimates).
     """
 
     ptp_mm: Any
@@ -44,6 +51,11 @@ class Metrics(NamedTuple):
     sat_frac: Any
     diverged: Any
     t_diverge: Any
+    th1_bound_frac: Any
+    th2_bound_frac: Any
+    th3_bound_frac: Any
+    th4_bound_frac: Any
+    theta_at_bound: Any
 
 
 def init(dtype):
@@ -51,8 +63,11 @@ def init(dtype):
     return acc.at[MIN_E].set(jnp.inf).at[MAX_E].set(-jnp.inf)
 
 
-def update(acc, e, u, umax, w):
-    """Add sample (e [m], u [V]) with weight w (1: counted, 0: ignored)."""
+def update(acc, e, u, umax, w, at_bound=None):
+    """Add sample (e [m], u [V]) with weight w (1: counted, 0: ignored).
+
+    ``at_bound``: (4,) booleans, estimate i at a projection bound this sample (None: no estimates).
+    """
     wf = w.astype(acc.dtype)
     n = acc[N] + wf
     delta = e - acc[MEAN]
@@ -69,11 +84,15 @@ def update(acc, e, u, umax, w):
         acc[SUM_U2] + wf * u * u,
         jnp.where(w, jnp.maximum(acc[MAX_U], jnp.abs(u)), acc[MAX_U]),
         acc[N_SAT] + wf * (jnp.abs(u) > umax).astype(acc.dtype),
+        *(acc[B1 + i] if at_bound is None else acc[B1 + i] + wf * at_bound[i].astype(acc.dtype) for i in range(4)),
     ])
 
 
-def finalize(acc, diverged, t_diverge) -> Metrics:
-    """Metrics in mm / V; NaN for every metric of a diverged run."""
+def finalize(acc, diverged, t_diverge, estimates: bool = False) -> Metrics:
+    """Metrics in mm / V; NaN for every metric of a diverged run.
+
+    ``estimates`` (static): the controller has adaptive estimates, so the bound shares are defined.
+    """
     n = jnp.maximum(acc[N], 1.0)
     mse = acc[SUM_E2] / n
     nan = jnp.nan
@@ -94,4 +113,7 @@ def finalize(acc, diverged, t_diverge) -> Metrics:
         sat_frac=g(acc[N_SAT] / n),
         diverged=diverged,
         t_diverge=jnp.where(diverged, t_diverge, nan),
+        **{f"th{i + 1}_bound_frac": g(acc[B1 + i] / n) if estimates else jnp.full_like(acc[N], nan)
+           for i in range(4)},
+        theta_at_bound=(~bad) & (acc[B1] + acc[B2] + acc[B3] + acc[B4] > 0) if estimates else jnp.zeros_like(diverged),
     )

@@ -356,7 +356,9 @@ FIELDS: dict[str, dict[str, FieldSpec]] = {
         "amp": _f("m"), "freq": _f("Hz", **_NONNEG), "amp2": _f("m"), "freq2": _f("Hz", **_NONNEG),
         "offset": _f("m"), "mass_factor": _f("-", **_POS), "settle": _f("s", **_NONNEG),
     },
-    "pid": {"kp": _f("V/m"), "ki": _f("V/(m s)"), "kd": _f("V s/m"), "tf": _f("s", **_NONNEG)},
+    # negative gains would turn the feedback into positive feedback: not a design, a sign error
+    "pid": {"kp": _f("V/m", **_NONNEG), "ki": _f("V/(m s)", **_NONNEG), "kd": _f("V s/m", **_NONNEG),
+            "tf": _f("s", **_NONNEG)},
     "bsc": {"k1": _f("1/s", **_POS), "k2": _f("N s/m", **_NONNEG), "k3": _f("1/s", **_POS)},
     "wfc": {
         "k1": _f("1/s", **_POS), "k2s1": _f("N s/m", **_NONNEG), "k2s2": _f("N s/m", **_NONNEG),
@@ -421,6 +423,15 @@ def check_setup(setup: Setup) -> None:
                 )
             if np.any(np.abs(np.asarray(pl.y0)) >= np.asarray(pl.stroke)):
                 raise ParamError(f"plant.y0 = {pl.y0!r} must lie inside the stroke (|y0| < plant.stroke)")
+            sc = setup.scenario
+            reach = np.abs(np.asarray(sc.offset)) + np.abs(np.asarray(sc.amp)) + np.abs(np.asarray(sc.amp2))
+            if np.any(reach >= np.asarray(pl.stroke)):
+                i = int(np.argmax(np.broadcast_to(reach - np.asarray(pl.stroke), np.broadcast(reach, pl.stroke).shape)))
+                r = float(np.broadcast_to(reach, np.broadcast(reach, pl.stroke).shape).flat[i])
+                st = float(np.broadcast_to(np.asarray(pl.stroke, float), np.broadcast(reach, pl.stroke).shape).flat[i])
+                raise ParamError(f"scenario.amp = {float(np.asarray(sc.amp).flat[0] if np.ndim(sc.amp) else sc.amp)!r}: "
+                                 f"the reference reaches |offset| + |amp| + |amp2| = {r:g} m, outside the stroke "
+                                 f"plant.stroke = {st:g} m: allowed |offset| + |amp| + |amp2| < plant.stroke")
 
 
 # --- paths -----------------------------------------------------------------

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 
 from . import friction as fr_mod
-from .params import LoadParams, Params, PlantParams
+from .params import LoadParams, Params
 
 TWO_PI = 2.0 * jnp.pi
 
@@ -196,8 +196,11 @@ def _step(s, us, t, d_extra, c: Coefficients):
     xv_half = us + du * c.dec_half
     xv_full = us + du * c.dec_full
     d_half = load_force(t + half, c.load) + d_extra
-    # spool and load at the stage times 0, h/2, h/2, h (the spool by its exact solution)
-    xvs = (xv0, xv_half, xv_half, xv_full)
+    # spool and load at the stage times 0, h/2, h/2, h (the spool by its exact solution). An ideal
+    # valve (or one so fast that exp(-h/tau_v) underflows) is at the held command for every s > 0:
+    # its start value xv0 belongs to the previous command and must not enter the first stage.
+    xv_first = jnp.where(c.dec_full > 0, xv0, us)
+    xvs = (xv_first, xv_half, xv_half, xv_full)
     ds = (load_force(t, c.load) + d_extra, d_half, d_half, load_force(t + h, c.load) + d_extra)
 
     def deriv(q, z, a, i):

@@ -30,6 +30,13 @@ def theta_bounds(gains: WFCGains, model: Model):
     return lo, hi
 
 
+def at_bound(state, gains: WFCGains, model: Model):
+    """(4,) booleans: theta^_i sits at its lower or upper projection bound (the clip was active)."""
+    lo, hi = theta_bounds(gains, model)
+    th = state[:4]
+    return (th <= lo) | (th >= hi)
+
+
 def init(gains: WFCGains, model: Model, dtype):
     th = dm.theta_nominal(model)
     return jnp.concatenate([th, jnp.zeros(3, dtype=th.dtype)]).astype(dtype)
