@@ -97,9 +97,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _setup_from(args, scenario: str | None = None):
     """Nominal set, then the gains file, sensor preset and scenario, then ``--set`` overrides."""
-    from .experiments.gains import apply_gains, default_gains, read_gains_file
+    from .experiments.gains import apply_gains, default_gains, paper, read_gains_file
     from .model.params import apply_overrides
-    from .experiments.gains import paper
 
     setup = paper(default_gains=False)
     setup = apply_gains(setup, default_gains())

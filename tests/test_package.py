@@ -75,15 +75,20 @@ def test_model_knows_no_gains_files():
             assert target[:1] != ["experiments"], f"{path}:{line}"
 
 
+def _fresh_interpreter(code: str):
+    """The JSON last printed by ``code`` in a new Python without XLA_FLAGS or the opt-out set."""
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "EHSS_JAX_PLATFORM_DEFAULTS")}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def test_importing_the_package_changes_no_global_state():
     """XLA_FLAGS and the device count are untouched by ``import ehss_jax`` (fresh interpreter)."""
     code = ("import os, json; before = os.environ.get('XLA_FLAGS'); import ehss_jax, ehss_jax.cli, "
             "ehss_jax.report, ehss_jax.experiments.sweep, ehss_jax.experiments.tune; import jax; "
             "print(json.dumps([before, os.environ.get('XLA_FLAGS'), jax.device_count(), "
             "jax.config.read('jax_enable_x64')]))")
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "EHSS_JAX_PLATFORM_DEFAULTS")}
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
-    before, after, n_dev, x64 = json.loads(out.stdout.strip().splitlines()[-1])
+    before, after, n_dev, x64 = _fresh_interpreter(code)
     assert before is None and after is None
     assert n_dev == 1 and x64 is False
 
@@ -94,9 +99,7 @@ def test_configure_cpu_is_the_documented_opt_in():
             "jnp.zeros(1).block_until_ready(); late = None\n"
             "try:\n    os.environ.pop('XLA_FLAGS'); ehss_jax.configure_cpu()\nexcept RuntimeError as e:\n"
             "    late = str(e)\nprint(json.dumps([added, jax.device_count(), late]))")
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "EHSS_JAX_PLATFORM_DEFAULTS")}
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
-    added, n_dev, late = json.loads(out.stdout.strip().splitlines()[-1])
+    added, n_dev, late = _fresh_interpreter(code)
     n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     assert f"--xla_force_host_platform_device_count={n}" in added and n_dev == n
     assert late and "before the first JAX computation" in late  # too late is an error, not a silent no-op

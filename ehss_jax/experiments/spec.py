@@ -1,17 +1,10 @@
-"""Sweep specifications (TOML): schema, validation and expansion into a variation table.
+"""Sweep specifications: TOML text parsed and validated into a :class:`Spec`.
 
-A spec names the controllers, scenarios and sensors of a sweep and says, for every
+The settings' types and ranges are :mod:`.schema`'s; the rows a spec expands into are
+:mod:`.variations`'. A spec names the controllers, scenarios and sensors of a sweep and says, for every
 parameter, whether it is fixed, a grid axis or a distribution. Validation happens
 entirely before any simulation: a bad spec raises :class:`SpecError` naming the field
 and what is allowed (the CLI turns it into exit status 2 and writes nothing).
-
-Rows of the variation table are the cross product
-
-    controllers x scenarios x grid points x samples
-
-in that nesting order; ``sample_id`` numbers the plant variations (grid point, sample),
-shared by every controller and scenario, so results can be paired. Nothing about the
-table depends on how it is later chunked.
 
 See README.md ("Sweep specifications") for a full example.
 """
@@ -134,9 +127,6 @@ def _range(where, value, lo=None, hi=None, lo_open=False):
     check(where, value, Key(int if isinstance(value, int) and not isinstance(value, bool) else float, lo, hi, lo_open))
 
 
-_unknown = unknown
-
-
 def _flatten_params(tree: dict, prefix: str = "params", root: str = "params") -> dict[str, object]:
     """{"plant.m": value-or-table} from the nested [params.*] tables."""
     out = {}
@@ -190,14 +180,12 @@ def _parse_param(path: str, value, spec: Spec, grids: list | None = None, where_
         need = DIST_ARGS[dist]
         for k in value:
             if k != "dist" and k not in need:
-                raise _unknown(where, k, ("dist",) + need)
+                raise unknown(where, k, ("dist",) + need)
         args = {}
         for k in need:
             if k not in value:
                 raise SpecError(f"{where}: distribution '{dist}' needs {', '.join(need)}; '{k}' is missing")
-            args[k] = _check_type(f"{where}.{k}", value[k], float)
-            if not math.isfinite(args[k]):
-                raise SpecError(f"{where}.{k} = {args[k]} must be finite")
+            args[k] = _check_type(f"{where}.{k}", value[k], float)  # finite, by the schema's check
         if "low" in args and args["low"] >= args["high"]:
             raise SpecError(f"{where}: low = {args['low']:g} must be below high = {args['high']:g}")
         if dist == "loguniform" and args["low"] <= 0:
@@ -212,7 +200,7 @@ def _parse_param(path: str, value, spec: Spec, grids: list | None = None, where_
         return
     for k in value:
         if k != kind:
-            raise _unknown(where, k, (kind,))
+            raise unknown(where, k, (kind,))
     arg = value[kind]
     if kind == "values":
         if not isinstance(arg, list) or not arg:
@@ -271,7 +259,7 @@ def _parse_scenarios(items) -> list:
                 if k == "id":
                     continue
                 if k not in Scenario._fields:
-                    raise _unknown(where, k, ("id",) + Scenario._fields)
+                    raise unknown(where, k, ("id",) + Scenario._fields)
                 v = _check_type(f"{where}.{k}", v, float)
                 _check_param_value(f"scenario.{k}", v, f"{where}.{k}")
                 sc = sc._replace(**{k: v})
@@ -306,7 +294,7 @@ def parse_spec(text: str, source: str = "spec", overrides: dict | None = None, b
     raw = {**raw, **{k: v for k, v in (overrides or {}).items() if v is not None}}
     for key in raw:
         if key not in schema.SPEC:
-            raise _unknown(source, key, schema.SPEC)
+            raise unknown(source, key, schema.SPEC)
     values = check_table("", raw, schema.SPEC)  # types, ranges and choices of every top-level setting
     if "name" not in values:
         raise SpecError(f"{source}: 'name' is required")
@@ -411,7 +399,7 @@ def _parse_maps(items, spec: Spec, params: dict) -> None:
             raise SpecError(f"{where}: expected a table with 'name' and 'params'")
         for k in m:
             if k not in ("name", "params"):
-                raise _unknown(where, k, ("name", "params"))
+                raise unknown(where, k, ("name", "params"))
         name = _check_type(f"{where}.name", m.get("name", f"map{i}"), str)
         if name in names:
             raise SpecError(f"{where}.name: map '{name}' appears twice")

@@ -2,22 +2,21 @@
 
 Execution model:
 
-* The variation table (:mod:`ehss_jax.spec`) is cut into chunks of ``chunk_size`` rows,
+* The variation table (:mod:`ehss_jax.experiments.variations`) is cut into chunks of ``chunk_size`` rows,
   each chunk within one controller (the controller is static in the compiled
   program). The last chunk of each controller is padded to the full size by repeating
   its last row, so one program per (controller, precision, chunk shape) is compiled
   once and reused; padding rows are dropped before writing.
-* A chunk is cut into fixed-shape blocks placed round-robin on all local devices
-  (``jax.sharding.SingleDeviceSharding``) and run by one compiled block program;
-  asynchronous dispatch keeps every device busy. Rows are independent, so nothing
-  crosses devices (see :func:`_block_program` for why blocks are placed rather than
-  one program partitioned).
+* A chunk is cut into fixed-shape blocks placed round-robin on all local devices and
+  run by the engine's one block program (:func:`ehss_jax.simulate.run_blocks`; see
+  :func:`ehss_jax.simulate.block_program` for why blocks are placed rather than one
+  program partitioned).
 * With several processes (``jax.distributed``), process ``i`` owns the chunks whose
   index is ``i`` modulo the process count and writes their part files; the union of
   every process's parts is the single-process dataset.
-* Each row's noise key is ``fold_in(fold_in(key(seed), sample_id), scenario_index)``:
-  it depends on the row's identity only, never on its chunk, device or process, and
-  the controllers see the same noise on the same plant and scenario.
+* Each row's noise key is :func:`ehss_jax.simulate.row_key` of its (seed, sample_id,
+  scenario_index): never its chunk, device or process.
+* With ``record_every``, a chunk's trajectories go to ``_trajectories/`` before its part.
 """
 
 from __future__ import annotations

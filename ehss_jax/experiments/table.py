@@ -49,10 +49,11 @@ def table_spec(setup: Setup, config: SimConfig = SimConfig(), seed: int = 0, rec
                 description="Table 2 of Enyan & Ruiz Paez (2023) in simulation, nominal plant")
 
 
-def run_spec_table(spec: Spec, devices=None):
+def run_spec_table(spec: Spec, devices=None, trajectories: bool = False):
     """Every row of a small spec, computed in memory: (DataFrame of ids, parameters and metrics, trajectories).
 
-    Trajectories are a long DataFrame as in a dataset's ``_trajectories/`` (None unless recorded).
+    With ``trajectories``, the recorded ones as a long DataFrame as in a dataset's
+    ``_trajectories/`` (None unless the spec records them or when not asked for).
     """
     from .sweep import compute_chunk, plan_chunks, trajectory_table
     from .variations import plant_samples, shared_columns
@@ -63,7 +64,7 @@ def run_spec_table(spec: Spec, devices=None):
         cols, used, metrics, traj = compute_chunk(spec, c, samples, shared, devices)
         ids = {k: cols[k] for k in ("variation_id", "sample_id", "scenario_index", "controller", "scenario")}
         frames.append(pd.DataFrame({**ids, **used, **metrics}))
-        if traj is not None:
+        if traj is not None and trajectories:
             trajs.append(trajectory_table(cols, traj, spec).to_pandas())
     df = pd.concat(frames, ignore_index=True)
     df["diverged"] = df["diverged"].astype(bool)

@@ -424,14 +424,14 @@ def check_setup(setup: Setup) -> None:
             if np.any(np.abs(np.asarray(pl.y0)) >= np.asarray(pl.stroke)):
                 raise ParamError(f"plant.y0 = {pl.y0!r} must lie inside the stroke (|y0| < plant.stroke)")
             sc = setup.scenario
-            reach = np.abs(np.asarray(sc.offset)) + np.abs(np.asarray(sc.amp)) + np.abs(np.asarray(sc.amp2))
-            if np.any(reach >= np.asarray(pl.stroke)):
-                i = int(np.argmax(np.broadcast_to(reach - np.asarray(pl.stroke), np.broadcast(reach, pl.stroke).shape)))
-                r = float(np.broadcast_to(reach, np.broadcast(reach, pl.stroke).shape).flat[i])
-                st = float(np.broadcast_to(np.asarray(pl.stroke, float), np.broadcast(reach, pl.stroke).shape).flat[i])
-                raise ParamError(f"scenario.amp = {float(np.asarray(sc.amp).flat[0] if np.ndim(sc.amp) else sc.amp)!r}: "
-                                 f"the reference reaches |offset| + |amp| + |amp2| = {r:g} m, outside the stroke "
-                                 f"plant.stroke = {st:g} m: allowed |offset| + |amp| + |amp2| < plant.stroke")
+            off, amp, amp2, stroke = np.broadcast_arrays(*(np.asarray(x, float) for x in
+                                                           (sc.offset, sc.amp, sc.amp2, pl.stroke)))
+            reach = np.abs(off) + np.abs(amp) + np.abs(amp2)
+            if np.any(reach >= stroke):
+                i = int(np.argmax(reach - stroke))  # the worst variation
+                raise ParamError(f"scenario.amp = {amp.flat[i]!r}: the reference reaches |offset| + |amp| + |amp2| "
+                                 f"= {reach.flat[i]:g} m, outside the stroke plant.stroke = {stroke.flat[i]:g} m: "
+                                 "allowed |offset| + |amp| + |amp2| < plant.stroke")
 
 
 # --- paths -----------------------------------------------------------------
