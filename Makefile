@@ -15,8 +15,10 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# Two workers (pytest-xdist), one test file each at a time: most of the suite's time is XLA
+# compiling, which is single-threaded, so the two cores compile side by side.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto --dist loadfile
 
 # The default sweep: sweeps/monte_carlo.toml into results/monte_carlo/ (resumes if interrupted).
 sweep: $(STAMP)

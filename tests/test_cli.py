@@ -114,7 +114,7 @@ def test_set_overrides_reach_the_simulation(capsys):
 
 def test_table_prints_and_writes_parquet(capsys, tmp_path):
     out_file = tmp_path / "t2.parquet"
-    rc, out, _ = run(capsys, "table", "--duration", "1.5", "--out", str(out_file))
+    rc, out, _ = run(capsys, "table", "--duration", "2", "--out", str(out_file))  # 2 s as elsewhere: one compile
     assert rc == 0
     assert "ordering held in" in out and "w/FC" in out and "ours / paper" in out
     df = pd.read_parquet(out_file)

@@ -5,6 +5,7 @@ import re
 from html.parser import HTMLParser
 from pathlib import Path
 
+import jax
 import numpy as np
 import pandas as pd
 import pytest
@@ -50,6 +51,10 @@ beta = { dist = "uniform", low = 3e8, high = 1.2e9 }
 """
 
 
+# the report reads datasets; they need not be computed on every device (saves a compile per device)
+ONE = jax.local_devices()[:1]
+
+
 class Page(HTMLParser):
     def __init__(self):
         super().__init__()
@@ -71,14 +76,14 @@ class Page(HTMLParser):
 def report(tmp_path_factory):
     d = tmp_path_factory.mktemp("rep")
     for kind, body in (("grid", GRID), ("mc", MC)):
-        run_sweep(parse_spec(SWEEP.format(kind=kind, body=body)), d / kind, quiet=True)
+        run_sweep(parse_spec(SWEEP.format(kind=kind, body=body)), d / kind, quiet=True, devices=ONE)
     tune_spec = parse_spec(SWEEP.format(kind="tune", body=MC).replace('["pid", "bsc", "wfc"]', '["pid"]')
                            + '[tune]\ngains = ["kp", "ki"]\nsteps = 2\neval_every = 1\nvalidation_n = 2\n')
     run_tune(tune_spec, tune_config(tune_spec), d / "tune", log=lambda s: None)
     # Table 2's kind of dataset (nominal rows, trajectories recorded), short
     t2 = table_spec(paper()._replace(scenario=Scenario(settle=0.2)), SimConfig(duration=0.6, precision="float32",
                                                                                substeps=4))
-    run_sweep(t2, d / "paper_table2", quiet=True)
+    run_sweep(t2, d / "paper_table2", quiet=True, devices=ONE)
     out = d / "report"
     build_report([d / "paper_table2", d / "grid", d / "mc", d / "tune"], out)
     page = Page()
@@ -186,7 +191,7 @@ def test_headless_browser_renders_the_page(report, tmp_path):
 def test_sobol_section_for_a_saltelli_sweep(tmp_path):
     body = MC.replace("[sampling]\nn = 8", '[sampling]\ndesign = "saltelli"\nn = 8')
     run_sweep(parse_spec(SWEEP.format(kind="sal", body=body).replace("chunk_size = 12", "chunk_size = 16")),
-              tmp_path / "sal", quiet=True)
+              tmp_path / "sal", quiet=True, devices=ONE)
     out = tmp_path / "rep"
     build_report([tmp_path / "sal"], out)
     html = (out / "index.html").read_text()

@@ -99,15 +99,14 @@ def test_unstable_start_gives_no_nan(tmp_path):
     assert info["loss_before"] > 50.0  # the penalty of the diverged run dominates
     assert np.isfinite(hist["train_loss"]).all() and np.isfinite(hist["grad_norm"].iloc[1:]).all()
     assert all(np.isfinite(v) for v in info["gains_after"].values())
-    for mode in ("forward", "reverse"):
-        spec2, cfg2 = spec_and_cfg(text.replace('loss = "rmse"', f'loss = "rmse"\nmode = "{mode}"'))
-        batch = make_batch(spec2, spec2.seed, spec2.n_samples)
-        conf = spec2.config()._replace(checkpoint_every=cfg2.checkpoint_every)
-        f_loss = make_loss(spec2, cfg2, conf)
-        phi = jnp.log(jnp.array([cfg2.init[n] for n in cfg2.gains]))
-        g = jax.jacfwd(lambda p: f_loss(p, batch)[0])(phi) if mode == "forward" else \
-            jax.grad(lambda p: f_loss(p, batch)[0])(phi)
-        assert np.all(np.isfinite(np.asarray(g)))
+    # forward mode is the tuner's own step: its gradient had no non-finite entry to drop
+    assert (hist["grad_nonfinite"].iloc[1:] == 0).all()
+    # and reverse mode through the checkpointed scan, taken here directly
+    spec2, cfg2 = spec_and_cfg(text.replace('loss = "rmse"', 'loss = "rmse"\nmode = "reverse"'))
+    batch = make_batch(spec2, spec2.seed, spec2.n_samples)
+    f_loss = make_loss(spec2, cfg2, spec2.config()._replace(checkpoint_every=cfg2.checkpoint_every))
+    phi = jnp.log(jnp.array([cfg2.init[n] for n in cfg2.gains]))
+    assert np.all(np.isfinite(np.asarray(jax.grad(lambda p: f_loss(p, batch)[0])(phi))))
 
 
 def test_tuned_gains_file_round_trips_into_table(tmp_path, capsys):
@@ -117,16 +116,18 @@ def test_tuned_gains_file_round_trips_into_table(tmp_path, capsys):
     data = json.loads(gains_file.read_text())
     assert set(data) == {"bsc", "_meta"} and data["bsc"]["k1"] == pytest.approx(info["gains_after"]["k1"])
     out = tmp_path / "table.parquet"
-    assert cli.main(["table", "--duration", "1.2", "--gains", str(gains_file), "--out", str(out)]) == 0
+    # 2 s, as the other tests that run the table: the same block programs, compiled once
+    assert cli.main(["table", "--duration", "2", "--gains", str(gains_file), "--out", str(out)]) == 0
     capsys.readouterr()
     df = pd.read_parquet(out)
     row = df[(df.scenario == "s30_050") & (df.controller == "bsc")].iloc[0]
     sets = [f"bsc.{k}={v!r}" for k, v in data["bsc"].items()]
-    argv = ["simulate", "--controller", "bsc", "--scenario", "s30_050", "--duration", "1.2", "--seed", "0"]
+    argv = ["simulate", "--controller", "bsc", "--scenario", "s30_050", "--duration", "2", "--seed", "0"]
     assert cli.main(argv + sum((["--set", s] for s in sets), [])) == 0
     direct = json.loads(capsys.readouterr().out)
-    # the table's noise key for scenario index 1 differs from simulate's key(0): compare loosely,
-    # but tightly enough that default gains (different k1, k2, k3) would fail
+    # simulate draws the table row's noise, but a single run's program rounds differently from a
+    # block of rows under the 1 um quantiser: compare loosely, but tightly enough that default gains
+    # (different k1, k2, k3) would fail
     assert row["rmse_mm"] == pytest.approx(direct["rmse_mm"], rel=0.2)
 
 

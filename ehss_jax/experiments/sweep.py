@@ -154,8 +154,12 @@ class _Interrupt:
 
 
 def run_sweep(spec: Spec, out_dir: Path | None = None, overwrite: bool = False, quiet: bool = False,
-              process_id: int = 0, num_processes: int = 1, log=None) -> dict:
+              process_id: int = 0, num_processes: int = 1, log=None, devices=None) -> dict:
     """Run (or resume) a sweep; returns a summary of this process's work.
+
+    ``devices``: where the blocks run (default every local device). A row's values do not
+    depend on it; a small sweep on one device saves compiling each block program again per
+    device.
 
     Raises:
         store.DatasetMismatch: the directory holds a different dataset (and not ``overwrite``).
@@ -163,7 +167,7 @@ def run_sweep(spec: Spec, out_dir: Path | None = None, overwrite: bool = False, 
     log = log or (lambda s: print(s, file=sys.stderr))
     out_dir = Path(out_dir) if out_dir else default_out_dir(spec)
     chunk_size = spec.chunk_size
-    devices = jax.local_devices()
+    devices = jax.local_devices() if devices is None else list(devices)
     check_fit(spec, len(devices))
     ident = identity(spec, chunk_size)
     store.prepare(out_dir, ident, overwrite, clear=process_id == 0)
