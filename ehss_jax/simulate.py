@@ -67,7 +67,7 @@ def dtype_of(config: SimConfig):
 
 
 def simulate(controller: str, gains, params: Params, scenario: Scenario, key, config: SimConfig = SimConfig(),
-             model: Model | None = None) -> Result:
+             model: Model | None = None, substeps=None) -> Result:
     """Run one closed-loop experiment.
 
     Args:
@@ -78,6 +78,10 @@ def simulate(controller: str, gains, params: Params, scenario: Scenario, key, co
         key: a ``jax.random`` key (threefry); the noise of sample k is a function of (key, k).
         config: static settings (horizon, rate, substeps, recording, precision).
         model: the controller's nominal model; defaults to the ``paper`` set.
+        substeps: optionally, the substep count as a runtime int32 (traced) instead of
+            ``config.substeps``: one compiled program then runs any count (the batched
+            evaluator's way; the accuracy check compares counts with it). Its substep loop
+            is not reverse-differentiable; forward mode works.
 
     Returns:
         :class:`Result` with :class:`metrics.Metrics` and the optional trajectory.
@@ -91,7 +95,7 @@ def simulate(controller: str, gains, params: Params, scenario: Scenario, key, co
 
     n_steps = config.n_steps
     T = 1.0 / config.rate
-    h = T / config.substeps
+    h = T / (config.substeps if substeps is None else jnp.asarray(substeps).astype(dtype))
     p = params.plant
     m_true = p.m * scenario.mass_factor
     s = params.sensors
@@ -133,8 +137,13 @@ def simulate(controller: str, gains, params: Params, scenario: Scenario, key, co
         acc = met.update(acc, e, u, p.umax, (t >= scenario.settle) & ~diverged, bound)
 
         # Kept rolled: unrolling the substeps compiled 6x slower (30 s vs 5 s for a
-        # gradient) for no measurable run-time gain on the CPU.
-        x_new = plant_mod.advance(x, us, t, d_rand, coef, config.substeps)
+        # gradient) for no measurable run-time gain on the CPU. One substep runs on a trip
+        # count XLA cannot fold (k >= 0), so that XLA keeps it in its own loop (see advance).
+        if substeps is not None:
+            x_new = plant_mod.advance_runtime(x, us, t, d_rand, coef, substeps)
+        else:
+            trip = jnp.minimum(k, 0) + 1 if config.substeps == 1 else None
+            x_new = plant_mod.advance(x, us, t, d_rand, coef, config.substeps, trip)
         bad = (~jnp.all(jnp.isfinite(x_new))) | (jnp.abs(x_new[0]) > p.stroke) | (~u_ok)
         bad = bad | (~jnp.all(jnp.isfinite(cs_new)))
         newly = bad & ~diverged
@@ -226,7 +235,7 @@ def row_key(seed, sample_id, scenario_index):
     return jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), sample_id), scenario_index)
 
 
-def batched(controller: str, config: SimConfig, batch, keys) -> Result:
+def batched(controller: str, config: SimConfig, batch, keys, substeps=None) -> Result:
     """:func:`simulate` vmapped over rows: the one vmap of the package.
 
     Args:
@@ -234,39 +243,52 @@ def batched(controller: str, config: SimConfig, batch, keys) -> Result:
             column with one entry per row, a 0-d leaf is shared by every row (a runtime
             scalar rather than a column in every loop fusion).
         keys: one key per row.
+        substeps: optional runtime substep count shared by every row (see :func:`simulate`).
     """
     axes = jax.tree_util.tree_map(lambda x: 0 if jnp.ndim(x) else None, batch)
 
     def one(b, key):
         gains, params, scenario, model = b
-        return simulate(controller, gains, params, scenario, key, config, model)
+        return simulate(controller, gains, params, scenario, key, config, model, substeps)
 
     return jax.vmap(one, in_axes=(axes, 0))(batch, keys)
 
 
-def evaluate(controller: str, config: SimConfig, batch, sample_ids, scenario_ids, seed) -> Result:
+def evaluate(controller: str, config: SimConfig, batch, sample_ids, scenario_ids, seed, substeps=None) -> Result:
     """Rows to results: the batched evaluator that sweep, table, tune and gain search share.
 
-    Pure and traceable (tune differentiates through it); each row's key is
-    :func:`row_key` of ``(seed, sample_id, scenario_index)``.
+    Pure and traceable (tune differentiates through it, with ``substeps`` None so that the
+    count is ``config.substeps``); each row's key is :func:`row_key` of
+    ``(seed, sample_id, scenario_index)``.
     """
     keys = jax.vmap(lambda s, c: row_key(seed, s, c))(sample_ids, scenario_ids)
-    return batched(controller, config, batch, keys)
+    return batched(controller, config, batch, keys, substeps)
 
 
 @functools.partial(jax.jit, static_argnames=("controller", "config"))
+def _block_program(controller, config, batch, sample_ids, scenario_ids, seed, substeps):
+    return evaluate(controller, config, batch, sample_ids, scenario_ids, seed, substeps)
+
+
 def block_program(controller, config, batch, sample_ids, scenario_ids, seed):
-    """:func:`evaluate` compiled for one block of rows.
+    """:func:`evaluate` compiled for one block of rows, with ``config.substeps`` a runtime value.
 
     Every row of a sweep is computed by this one program on one fixed block shape, on
     whichever local device its block was placed. XLA's CPU code rounds differently for
     different vector shapes, for different loop positions of the same shape, and for a
-    program partitioned over several devices by SPMD (all seen here: float32 RMSEs
-    differing by 1e-5 to 2e-3, amplified by the position quantiser). Placing whole
-    blocks on devices, rather than partitioning one program across them, keeps rows
-    bit-identical whatever the chunk size, device count or process count.
+    program partitioned over several devices by SPMD or replicated by pmap (all seen
+    here: float32 RMSEs differing by 1e-5 to 2e-3, amplified by the position quantiser;
+    one ``shard_map`` executable for two devices rounds unlike the same program on one).
+    Placing whole blocks on devices, rather than partitioning one program across them,
+    keeps rows bit-identical whatever the chunk size, device count or process count.
+
+    The substep count is passed at run time, so one executable per (controller, block
+    shape, device) serves every count: the accuracy check's probes at n and 8n
+    substeps and the sweep after it compile nothing more, and the persistent compilation
+    cache serves any count.
     """
-    return evaluate(controller, config, batch, sample_ids, scenario_ids, seed)
+    return _block_program(controller, config._replace(substeps=None), batch, sample_ids, scenario_ids, seed,
+                          np.int32(config.substeps))
 
 
 def run_blocks(controller, config, batch, sample_ids, scenario_ids, seed, block, devices=None) -> Result:

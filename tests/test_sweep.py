@@ -280,7 +280,7 @@ def test_two_processes_with_jax_distributed_equal_one(tmp_path, reference):
 
 
 def test_one_compile_per_controller_for_all_chunks(tmp_path):
-    from ehss_jax.simulate import block_program as _block_program
+    from ehss_jax.simulate import _block_program
 
     spec = parse_spec(SPEC.format(chunk=4).replace("duration = 0.6", "duration = 0.25"))  # a config of its own
     before = _block_program._cache_size()

@@ -23,6 +23,7 @@ relief); square-root arguments are clipped at 0 with gradient-safe guards.
 
 from __future__ import annotations
 
+import functools
 from typing import Any, NamedTuple
 
 import jax
@@ -210,12 +211,7 @@ def _step(s, us, t, d_extra, c: Coefficients):
     return (y1, v1, jnp.clip(P11, 0.0, c.Ps), jnp.clip(P21, 0.0, c.Ps), z1, xv_full)
 
 
-def advance(x, us, t, d_extra, c: Coefficients, n: int):
-    """``n`` substeps of ``c.h`` from state array x at time t with the command us held.
-
-    The loop carries the six states as separate values, so that under vmap each is one
-    contiguous (batch,) array and no stage reads a strided column of a (batch, 6) array.
-    """
+def _advance(x, us, t, d_extra, c: Coefficients, n):
     dtype = jnp.result_type(x)
 
     def body(j, s):
@@ -223,6 +219,44 @@ def advance(x, us, t, d_extra, c: Coefficients, n: int):
 
     s = jax.lax.fori_loop(0, n, body, tuple(x[i] for i in range(6)))
     return jnp.stack(s)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(5,))
+def _advance_runtime(x, us, t, d_extra, c, n, trip):
+    return _advance(x, us, t, d_extra, c, trip)
+
+
+@_advance_runtime.defjvp
+def _advance_runtime_jvp(n, primals, tangents):
+    return jax.jvp(lambda *a: _advance(*a, n), primals[:5], tangents[:5])
+
+
+def advance(x, us, t, d_extra, c: Coefficients, n: int, trip=None):
+    """``n`` substeps of ``c.h`` from state array x at time t with the command us held.
+
+    The loop carries the six states as separate values, so that under vmap each is one
+    contiguous (batch,) array and no stage reads a strided column of a (batch, 6) array.
+
+    ``trip``: optionally, an int32 equal to ``n`` that XLA cannot fold to a constant (the
+    engine derives it from its sample counter). The loop then runs on it. XLA inlines a
+    loop it knows to run once, and that inlined substep, fused into the rest of the control
+    sample, ran 2x slower than the same substep kept in its own loop (closed loop, one
+    substep; benchmarks/RESULTS.md). A loop on a runtime trip count is not
+    reverse-differentiable, so every derivative is taken through the same substeps on the
+    static loop (a JVP rule). The wrapper costs about 15 % at 2 or more substeps, where XLA
+    keeps the loop anyway, so pass ``trip`` for ``n == 1`` only.
+    """
+    if trip is None:
+        return _advance(x, us, t, d_extra, c, n)
+    return _advance_runtime(x, us, t, d_extra, c, n, trip)
+
+
+def advance_runtime(x, us, t, d_extra, c: Coefficients, n):
+    """:func:`advance` with the count ``n`` a runtime int32: any count, one compiled loop.
+
+    Forward mode only (a loop on a runtime trip count has no reverse-mode derivative).
+    """
+    return _advance(x, us, t, d_extra, c, n)
 
 
 def substep(x, us, t, h, d_extra, prm: Params, m):
