@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 BLOCK = int(os.environ.get("BENCH_BLOCK", "2048"))  # rows per block program
 
 
-def engine_rate(ctrl, n, precision, duration, sensors="bench", block=None, reps_s=1.0, shared=True):
+def engine_rate(ctrl, n, precision, duration, sensors="bench", block=None, reps_s=1.0, shared=True, substeps=10):
     """The sweep engine's path: rows in blocks of ``block`` on every local device.
 
     The same program and placement as ``ehss sweep`` (``sweep.run_blocks``); the plant
@@ -42,13 +42,12 @@ def engine_rate(ctrl, n, precision, duration, sensors="bench", block=None, reps_
     import jax
 
     import ehss_jax as E
-    from ehss_jax.simulate import broadcast_batch, specialise
-    from ehss_jax.experiments.sweep import _block_program, run_blocks
+    from ehss_jax.simulate import _block_program, broadcast_batch, run_blocks, specialise
 
     setup = E.paper()
     prm = setup.params._replace(sensors=E.SENSOR_PRESETS[sensors])
     dt = np.float64 if precision == "float64" else np.float32
-    cfg = specialise(E.SimConfig(duration=duration, precision=precision), prm)
+    cfg = specialise(E.SimConfig(duration=duration, precision=precision, substeps=substeps), prm)
     sc = E.SCENARIOS["s30_050"]._replace(settle=0.1)
     masses = np.full(n, 40.0, dtype=dt) * np.linspace(0.9, 1.1, n, dtype=dt)
     prm = prm._replace(plant=prm.plant._replace(m=masses))
@@ -62,7 +61,8 @@ def engine_rate(ctrl, n, precision, duration, sensors="bench", block=None, reps_
     block = min(n, block or BLOCK)
     one = jax.tree_util.tree_map(lambda x: x[:block] if x.ndim else x, (batch, ids, zeros))
     t0 = time.perf_counter()
-    compiled = _block_program.lower(ctrl, cfg, *one, 0).compile()
+    # the sweep's program: the substep count is a runtime argument
+    compiled = _block_program.lower(ctrl, cfg._replace(substeps=None), *one, 0, np.int32(substeps)).compile()
     compile_s = time.perf_counter() - t0
     run_blocks(ctrl, cfg, batch, ids, zeros, 0, block)  # warm-up: every device's executable
     reps, t = 0, 0.0
@@ -313,8 +313,7 @@ def roofline(rates):
 def memory_vs_duration(durations=(0.5, 2.0, 8.0)):
     """XLA's temp + argument bytes of the block program at several horizons (no trajectory)."""
     import ehss_jax as E
-    from ehss_jax.simulate import broadcast_batch, specialise
-    from ehss_jax.experiments.sweep import _block_program
+    from ehss_jax.simulate import _block_program, broadcast_batch, specialise
 
     setup = E.paper()
     out = {}
@@ -322,14 +321,65 @@ def memory_vs_duration(durations=(0.5, 2.0, 8.0)):
         cfg = specialise(E.SimConfig(duration=d, precision="float32"), setup.params)
         batch = broadcast_batch((setup.wfc, setup.params, E.SCENARIOS["s30_050"], setup.model), 1024, np.float32)
         ids = np.arange(1024, dtype=np.int32)
-        ma = _block_program.lower("wfc", cfg, batch, ids, ids, 0).compile().memory_analysis()
+        ma = _block_program.lower("wfc", cfg._replace(substeps=None), batch, ids, ids, 0,
+                                  np.int32(cfg.substeps)).compile().memory_analysis()
         out[d] = ma.temp_size_in_bytes + ma.argument_size_in_bytes + ma.output_size_in_bytes
+    return out
+
+
+def certified_rates(n=4096, duration=5.0, precisions=("float32", "float64")):
+    """Closed loops of ``duration`` per second at a certified 1 um, per controller and precision.
+
+    Two accuracy checks choose the count (``substeps = "auto"``, 1 um against 8x the
+    substeps, quantiser and noise off): one on the nominal plant (the five paper scenarios),
+    one on sweeps/monte_carlo.toml's box and scenarios (its probes: corners, design rows).
+    The engine then runs ``n`` loops of bench sensors at each count, as ``ehss sweep`` does.
+    """
+    from ehss_jax.experiments import accuracy
+    from ehss_jax.experiments.gains import paper
+    from ehss_jax.experiments.spec import load_spec
+    from ehss_jax.experiments.table import table_spec
+    from ehss_jax.model.params import SimConfig
+
+    rows = []
+    for prec in precisions:
+        mc = load_spec(ROOT / "sweeps" / "monte_carlo.toml", overrides={"precision": prec})
+        t0 = time.perf_counter()
+        mc_rec = accuracy.choose_substeps(mc)
+        mc_s = time.perf_counter() - t0
+        for ctrl in ("pid", "bsc", "wfc"):
+            spec = table_spec(paper(), SimConfig(duration=duration, precision=prec), substeps="auto", controllers=[ctrl])
+            nom = accuracy.choose_substeps(spec)
+            for label, rec in (("nominal plant", nom), ("monte_carlo.toml box", mc_rec)):
+                r = engine_rate(ctrl, n, prec, duration, substeps=rec["substeps"])
+                r10 = engine_rate(ctrl, n, prec, duration, substeps=10)
+                rows.append({"controller": ctrl, "precision": prec, "probes": label, "substeps": rec["substeps"],
+                             "certified": rec["certified"], "max_dev_um": rec["max_dev_um"][ctrl],
+                             "ill": rec["n_ill_conditioned"][ctrl], "n_probes": rec["n_probes"][ctrl],
+                             "loops_s": r["variations_s"], "substeps_s": r["substeps_s"], "loops_s_10": r10["variations_s"],
+                             "check_s": mc_s if label != "nominal plant" else nom["seconds"]})
+                print(rows[-1], flush=True)
+    return rows
+
+
+def certified_lines(rows, n, duration):
+    out = ["", f"Closed loops of {duration:g} s per second at a certified position accuracy (`substeps = \"auto\"`, "
+           f"1 um against 8x the substeps, ill-conditioned probes left out), {n} loops of bench sensors as "
+           "`ehss sweep` runs them, beside the old fixed 10 substeps:", "",
+           "| controller | precision | probes | substeps | certified | largest deviation um | ill-conditioned / probes | "
+           "loops/s | substeps/s | loops/s at 10 | speed-up | check s |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        out.append(f"| {r['controller']} | {r['precision']} | {r['probes']} | {r['substeps']} | {r['certified']} | "
+                   f"{r['max_dev_um']:.3g} | {r['ill']} / {r['n_probes']} | {r['loops_s']:.4g} | {r['substeps_s']:.3g} | "
+                   f"{r['loops_s_10']:.4g} | {r['loops_s'] / r['loops_s_10']:.2f} | {r['check_s']:.1f} |")
     return out
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="smaller batches (a smoke run)")
+    ap.add_argument("--certified-only", action="store_true",
+                    help="only the closed loops per second at a certified 1 um (appended to RESULTS.md)")
     args = ap.parse_args(argv)
     import jax
 
@@ -337,6 +387,17 @@ def main(argv=None):
 
     E.configure_cpu()  # the flags the ehss command uses, before JAX starts its backends
     E.enable_x64()
+    if args.certified_only:
+        n = 1024 if args.quick else 4096
+        lines = [f"\n## Closed loops per second at 1 um ({datetime.date.today().isoformat()}, `python "
+                 f"benchmarks/bench.py --certified-only{' --quick' if args.quick else ''}`)\n",
+                 f"JAX {jax.__version__}, {jax.devices()[0].platform} x {len(jax.devices())} devices, {os.cpu_count()} "
+                 "cores."] + certified_lines(certified_rates(n), n, 5.0) + [""]
+        text = "\n".join(lines)
+        print(text)
+        with open(ROOT / "benchmarks" / "RESULTS.md", "a") as f:
+            f.write(text + "\n")
+        return
     dur = 0.2 if args.quick else 0.5
     batches = [1, 256, 4096] if args.quick else [1, 256, 4096, 16384, 65536]
     from ehss_jax import _platform
@@ -396,6 +457,7 @@ def main(argv=None):
               f"| scipy solve_ivp (LSODA), one variation at a time | 2 runs | {sp['substeps_s']:.3g} | "
               f"{e_clean['substeps_s'] / sp['substeps_s']:.0f} (batched engine) / "
               f"{e_clean1['substeps_s'] / sp['substeps_s']:.1f} (engine at batch 1) |"]
+    lines += certified_lines(certified_rates(1024 if args.quick else 4096), 1024 if args.quick else 4096, 5.0)
     gv = grad_vs_forward(nb, dur)
     (tf, mf), (tg, mg) = gv["forward"], gv["gradient (jacfwd, 3 gains)"]
     lines += ["", f"Gradient of the mean RMSE of {nb} PID runs, float32: forward {tf:.2f} s ({mf / 2**20:.1f} MiB), "

@@ -79,6 +79,40 @@ def configure_cpu() -> list[str]:
     return added
 
 
+def compilation_cache_dir() -> str | None:
+    """Where the ``ehss`` command keeps JAX's persistent compilation cache (None: off).
+
+    ``JAX_COMPILATION_CACHE_DIR``, when set, is the user's choice and JAX reads it itself;
+    otherwise ``$XDG_CACHE_HOME/ehss_jax/xla`` (``~/.cache/ehss_jax/xla``).
+    ``EHSS_JAX_COMPILATION_CACHE=0`` turns it off.
+    """
+    if os.environ.get("EHSS_JAX_COMPILATION_CACHE", "1") == "0":
+        return None
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return os.environ["JAX_COMPILATION_CACHE_DIR"]
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "ehss_jax", "xla")
+
+
+def use_compilation_cache() -> str | None:
+    """Turn on JAX's persistent compilation cache at :func:`compilation_cache_dir` (the CLI calls this).
+
+    A rerun of a sweep, table or check then loads its block programs instead of compiling
+    them again (about 3 s per controller and device here). Compiled programs of any
+    duration are kept: the cache is keyed by the program, so a stale entry is never used.
+    """
+    path = compilation_cache_dir()
+    if path is None:
+        return None
+    import jax
+
+    if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        jax.config.update("jax_compilation_cache_dir", path)
+    if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    return path
+
+
 def enable_x64(on: bool = True) -> None:
     """Switch JAX's 64-bit mode; call before any array is made (float64 runs need it)."""
     import jax

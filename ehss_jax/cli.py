@@ -44,7 +44,11 @@ def _add_common(p: argparse.ArgumentParser) -> None:
                    help="gains file applied over the shipped defaults (repeatable, later files win)")
     p.add_argument("--duration", type=_number("--duration"), default=8.0, help="simulated time [s] (default 8)")
     p.add_argument("--rate", type=_number("--rate"), default=1000.0, help="control sample rate [Hz]")
-    p.add_argument("--substeps", type=int, default=10, help="plant substeps per sample (default 10)")
+    p.add_argument("--substeps", default="auto",
+                   help='plant substeps per sample, or "auto" (default): the fewest whose position deviation from '
+                        "8x as many is within --tolerance-um on these runs")
+    p.add_argument("--tolerance-um", type=_number("--tolerance-um"), default=1.0,
+                   help="--substeps auto: the position tolerance [um] (default 1)")
     p.add_argument("--precision", choices=("float32", "float64"), default="float64")
     p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
 
@@ -115,15 +119,29 @@ def _setup_from(args, scenario: str | None = None):
     return apply_overrides(setup, args.sets)
 
 
+def _substeps_from(args):
+    """--substeps as "auto" or a checked int."""
+    if args.substeps == "auto":
+        check_flag("--tolerance-um", args.tolerance_um, SPEC["tolerance_um"])
+        return "auto"
+    try:
+        n = int(args.substeps)
+    except ValueError:
+        raise UsageError(f"--substeps = '{args.substeps}': allowed \"auto\" or an integer in "
+                         f"[{SPEC['substeps'].lo:g}, {SPEC['substeps'].hi:g}]") from None
+    return check_flag("--substeps", n, SPEC["substeps"])
+
+
 def _config_from(args, record_every=0):
+    """The SimConfig of the flags; with --substeps auto its count is a placeholder (resolve it first)."""
     from .model.params import SimConfig
 
-    check_flag("--substeps", args.substeps, SPEC["substeps"])
+    substeps = _substeps_from(args)
     check_flag("--duration", args.duration, SPEC["duration"])
     check_flag("--rate", args.rate, SPEC["rate"])
     check_flag("--seed", args.seed, SPEC["seed"])
-    config = SimConfig(duration=args.duration, rate=args.rate, substeps=args.substeps, precision=args.precision,
-                       record_every=record_every)
+    config = SimConfig(duration=args.duration, rate=args.rate, substeps=1 if substeps == "auto" else substeps,
+                       precision=args.precision, record_every=record_every)
     if config.n_steps < 1:
         raise UsageError("--duration * --rate gives no sample: increase --duration or --rate")
     if record_every:
@@ -152,13 +170,26 @@ def cmd_simulate(args) -> int:
     if args.trajectory and not args.trajectory.endswith(".parquet"):
         raise UsageError(f"--trajectory = '{args.trajectory}' must name a .parquet file")
     t0 = time.perf_counter()
+    check = None
+    if _substeps_from(args) == "auto":  # the accuracy check on this one run
+        from .experiments import accuracy
+        from .experiments.table import table_spec
+
+        spec = table_spec(setup, config, args.seed, record_every=0, substeps="auto", tolerance_um=args.tolerance_um,
+                          controllers=[args.controller], scenarios=[(args.scenario, setup.scenario)])
+        check = accuracy.choose_substeps(spec, devices=jax.local_devices()[:1])
+        config = config._replace(substeps=check["substeps"])
     res = simulate_jit(args.controller, setup.gains(args.controller), setup.params, setup.scenario,
                        row_key(args.seed, 0, list(SCENARIOS).index(args.scenario)),  # the table's row key
                        config, setup.model)
     res = jax.block_until_ready(res)
     wall = time.perf_counter() - t0
     out = {"controller": args.controller, "scenario": args.scenario, "sensors": args.sensors,
-           "precision": args.precision, "duration_s": args.duration}
+           "precision": args.precision, "duration_s": args.duration, "substeps": config.substeps}
+    if check is not None:
+        out["accuracy"] = {"tolerance_um": check["tolerance_um"], "certified": check["certified"],
+                           "max_dev_um": check["max_dev_um"][args.controller],
+                           "ill_conditioned": check["n_ill_conditioned"][args.controller] > 0}
     out.update({k: _json_value(v) for k, v in res.metrics._asdict().items()})
     out["diverged"] = bool(out["diverged"])
     out["wall_s"] = round(wall, 3)
@@ -185,13 +216,15 @@ def cmd_table(args) -> int:
     if args.out and not args.out.endswith(".parquet"):
         raise UsageError(f"--out = '{args.out}' must name a .parquet file")
     t0 = time.perf_counter()
-    df, timing = run_table(setup, config, args.seed)
+    df, timing = run_table(setup, config, args.seed, substeps=_substeps_from(args), tolerance_um=args.tolerance_um)
     wall = time.perf_counter() - t0
     print(f"Table 2 in simulation ({args.sensors} sensors, {args.precision}, {args.duration:g} s, "
           f"metrics after {float(setup.scenario.settle):g} s, seed {args.seed})")
     print(format_table(df))
     print(f"{wall:.1f} s including compilation (15 closed loops x {config.n_steps} samples x "
-          f"{config.substeps} substeps; the rows of 'ehss sweep sweeps/paper_table2.toml')")
+          f"{timing['substeps']} substeps; the rows of 'ehss sweep sweeps/paper_table2.toml')")
+    if "accuracy" in timing:
+        print(_accuracy_line(timing["accuracy"]))
     if args.out:
         meta = {"kind": "table2", "sensors": args.sensors, "precision": args.precision, "seed": args.seed,
                 "duration_s": args.duration, "sets": args.sets, "gains": args.gains or ["default"],
@@ -199,6 +232,18 @@ def cmd_table(args) -> int:
         write_parquet(df, args.out, meta)
         print(f"wrote {args.out}")
     return 0
+
+
+def _accuracy_line(acc: dict) -> str:
+    """One line on the accuracy check: the count, the largest deviation and what was left out."""
+    worst = max((v for v in acc["max_dev_um"].values() if v is not None), default=0.0)
+    ill = sum(acc["n_ill_conditioned"].values())
+    unstable = sum(acc["n_unstable"].values())
+    probes = sum(acc["n_probes"].values())
+    verdict = "certified" if acc["certified"] else f"NOT certified: no count up to {acc['substeps']} met it"
+    return (f"substeps auto: {acc['substeps']} ({verdict}; largest position deviation from {acc['reference_factor']}x "
+            f"substeps {worst:.3g} um, tolerance {acc['tolerance_um']:g} um, {probes} probes, {ill} ill-conditioned "
+            f"and {unstable} unstable left out, {acc['seconds']:.1f} s)")
 
 
 def cmd_search_gains(args) -> int:
@@ -265,7 +310,10 @@ def cmd_sweep(args) -> int:
         return 130
     rate = info["variations_per_s"]
     print(f"{info['rows_simulated']} variations simulated ({info['rows_skipped']} already present) in "
-          f"{info['wall_s']:.1f} s: {rate:.4g} variations/s, {info['substeps_per_s']:.3g} plant substeps/s")
+          f"{info['wall_s']:.1f} s: {rate:.4g} variations/s, {info['substeps_per_s']:.3g} plant substeps/s at "
+          f"{info['substeps']} substeps")
+    if info.get("accuracy"):
+        print(_accuracy_line(info["accuracy"]))
     if info["complete"]:
         print(f"summary (RMSE spec {spec.rmse_spec_mm:g} mm):")
         print(f"  {'controller':<10}{'runs':>8}{'median RMSE':>14}{'p95 RMSE':>12}{'under spec':>12}{'diverged':>10}")
@@ -317,13 +365,15 @@ COMMANDS = {"simulate": cmd_simulate, "table": cmd_table, "sweep": cmd_sweep, "t
 
 
 def main(argv=None) -> int:
-    from ._platform import configure_cpu
+    from ._platform import configure_cpu, use_compilation_cache
 
-    # The command owns its process, so it takes the throughput flags (the library does not).
+    # The command owns its process, so it takes the throughput flags and the persistent
+    # compilation cache (the library does neither).
     try:
         configure_cpu()
     except RuntimeError:  # called in-process after JAX started (tests, notebooks): keep the devices there are
         pass
+    use_compilation_cache()
     parser = build_parser()
     args = parser.parse_args(argv)  # argparse itself exits 2 on unknown choices
     if getattr(args, "precision", None) == "float64" and args.command not in ("sweep", "tune"):  # specs decide

@@ -36,7 +36,7 @@ def test_row_key_is_the_documented_fold_in():
 
 def test_shipped_table_spec_is_the_table():
     """sweeps/paper_table2.toml is exactly the table's spec: the same identity, hence the same rows."""
-    assert load_spec(ROOT / "sweeps" / "paper_table2.toml").hash == table_spec(paper()).hash
+    assert load_spec(ROOT / "sweeps" / "paper_table2.toml").hash == table_spec(paper(), substeps="auto").hash
 
 
 @pytest.fixture(scope="module")
@@ -89,7 +89,10 @@ def test_simulate_uses_the_row_key(table_runs, capsys):
 
     ds = pd.read_parquet(table_runs / "paper_table2")
     row = ds[(ds.controller == "bsc") & (ds.scenario == "s30_050")].iloc[0]
-    assert cli.main(["simulate", "--controller", "bsc", "--scenario", "s30_050", "--duration", "2"]) == 0
+    # the dataset's count (its accuracy check ran on all 15 rows; simulate's own would run on this one)
+    n = json.loads((table_runs / "paper_table2" / "_dataset.json").read_text())["accuracy"]["substeps"]
+    assert cli.main(["simulate", "--controller", "bsc", "--scenario", "s30_050", "--duration", "2",
+                     "--substeps", str(n)]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["rmse_mm"] == pytest.approx(row["rmse_mm"], rel=1e-6)
     assert cli.main(["simulate", "--controller", "bsc", "--scenario", "s30_050", "--duration", "2",

@@ -105,7 +105,13 @@ SPEC: dict[str, Key] = {
     "duration": Key(float, 0.0, 3600.0, lo_open=True, doc="simulated time [s]"),
     "settle": Key(float, 0.0, doc="metrics ignore samples before this time [s]"),
     "rate": Key(float, 0.0, 1e6, lo_open=True, doc="controller sample rate [Hz]"),
-    "substeps": Key(int, 1, 1000, doc="plant substeps per sample"),
+    "substeps": Key(int, 1, 1000, doc='plant substeps per sample, or "auto" (the default): the fewest that '
+                    "meet tolerance_um (ehss_jax.experiments.accuracy)"),
+    "tolerance_um": Key(float, 0.0, 1e4, lo_open=True,
+                        doc="substeps = \"auto\": largest position deviation from 8x the substeps [um]"),
+    "substeps_max": Key(int, 1, 1000, doc="substeps = \"auto\": the largest count the check tries"),
+    "conditioning": Key(bool, doc="also run every row at one substep more: rmse_spread_mm and ill_conditioned "
+                                  "columns (the sweep costs about twice as much)"),
     "record_every": Key(int, 0, doc="record a trajectory point every this many samples (0: none)"),
     "chunk_size": Key(int, 1, MAX_CHUNK, doc="rows per chunk (one part file)"),
     "block": Key(int, 1, 1 << 16, doc="rows computed together in one vector shape"),

@@ -29,7 +29,7 @@ from .variations import plant_samples, rows, setup_from_columns
 from .sampling import DESIGNS, DIST_ARGS, DISTRIBUTIONS, Distribution, grid_values
 from ..model.scenarios import SCENARIOS
 
-SCHEMA_VERSION = 2  # 2: theta bound metrics, record_every and _trajectories/
+SCHEMA_VERSION = 3  # 2: theta bound metrics, record_every and _trajectories/; 3: substeps "auto", runtime substep count, conditioning
 GRID_KINDS = ("values", "linspace", "logspace")
 
 
@@ -42,7 +42,13 @@ class Spec:
     duration: float = 8.0
     settle: float = 1.0
     rate: float = 1000.0
-    substeps: int = 10
+    # "auto": chosen by the accuracy check (ehss_jax.experiments.accuracy), as every shipped spec says;
+    # a spec that says nothing keeps the count it always had
+    substeps: int | str = 10
+    tolerance_um: float = 1.0  # the accuracy check's bound on the position deviation [um]
+    substeps_max: int | None = None  # the accuracy check tries no count above this
+    conditioning: bool = False  # also run every row at one substep more and flag ill-conditioned rows
+    substeps_run: int | None = None  # the count the rows run at, once resolved (not part of the identity)
     record_every: int = 0  # record a trajectory point every this many samples (0: none)
     chunk_size: int = 4096
     block: int = 2048  # rows computed together in one vector shape (results depend on it at float rounding)
@@ -92,7 +98,10 @@ class Spec:
         return {
             "schema_version": SCHEMA_VERSION, "name": self.name, "seed": self.seed, "precision": self.precision,
             "duration": self.duration, "settle": self.settle, "rate": self.rate, "substeps": self.substeps,
-            "record_every": self.record_every, "sensors": self.sensors, "controllers": self.controllers, "block": self.block,
+            **({"tolerance_um": self.tolerance_um, "substeps_max": self.substeps_max}
+               if self.substeps == "auto" else {}),
+            "record_every": self.record_every, **({"conditioning": True} if self.conditioning else {}),
+            "sensors": self.sensors, "controllers": self.controllers, "block": self.block,
             "gains": {c: {k: float(v) for k, v in self.gains[c]._asdict().items()} for c in self.controllers},
             "scenarios": [[sid, {k: float(v) for k, v in sc._asdict().items()}] for sid, sc in self.scenarios],
             "fixed": self.fixed,
@@ -104,6 +113,20 @@ class Spec:
     def hash(self) -> str:
         return hashlib.sha256(json.dumps(self.identity(), sort_keys=True).encode()).hexdigest()[:16]
 
+    @property
+    def n_steps(self) -> int:
+        """Control samples per run."""
+        return int(round(self.duration * self.rate))
+
+    @property
+    def run_substeps(self) -> int:
+        """The substep count the rows run at: the explicit one, or the accuracy check's choice."""
+        n = self.substeps_run if self.substeps_run is not None else self.substeps
+        if n == "auto":
+            raise RuntimeError("substeps = 'auto' is not resolved yet: run the accuracy check first "
+                               "(ehss_jax.experiments.accuracy.choose_substeps, then accuracy.resolved)")
+        return int(n)
+
     def config(self):
         """The runs' SimConfig; the Stribeck exponent is compiled in when no row can differ from 2."""
         from ..model.params import FrictionParams, SimConfig
@@ -111,7 +134,7 @@ class Spec:
         varied = {p for _, g in self.blocks for p, _, _ in g} | {p for p, _ in self.dists}
         lam = self.fixed.get("friction.lam", FrictionParams().lam)
         exponent = 2.0 if "friction.lam" not in varied and lam == 2.0 else None
-        return SimConfig(duration=self.duration, rate=self.rate, substeps=self.substeps, precision=self.precision,
+        return SimConfig(duration=self.duration, rate=self.rate, substeps=self.run_substeps, precision=self.precision,
                          record_every=self.record_every, stribeck_exponent=exponent)
 
 
@@ -295,6 +318,12 @@ def parse_spec(text: str, source: str = "spec", overrides: dict | None = None, b
     for key in raw:
         if key not in schema.SPEC:
             raise unknown(source, key, schema.SPEC)
+    auto = raw.get("substeps") == "auto"
+    if auto:
+        raw = {k: v for k, v in raw.items() if k != "substeps"}
+    elif isinstance(raw.get("substeps"), str):
+        raise SpecError(f"substeps = {raw['substeps']!r}: allowed \"auto\" or an integer in "
+                        f"{schema.allowed(schema.SPEC['substeps'])}")
     values = check_table("", raw, schema.SPEC)  # types, ranges and choices of every top-level setting
     if "name" not in values:
         raise SpecError(f"{source}: 'name' is required")
@@ -305,9 +334,15 @@ def parse_spec(text: str, source: str = "spec", overrides: dict | None = None, b
     for k in ("description", "out", "sensors"):
         if k in values:
             setattr(spec, k, values[k])
-    for k in ("seed", "precision", "duration", "settle", "rate", "rmse_spec_mm", "substeps", "block", "chunk_size"):
+    for k in ("seed", "precision", "duration", "settle", "rate", "rmse_spec_mm", "substeps", "block", "chunk_size",
+              "tolerance_um", "substeps_max", "conditioning"):
         if k in values:
             setattr(spec, k, values[k])
+    if auto:
+        spec.substeps = "auto"
+    for k in ("tolerance_um", "substeps_max"):
+        if k in values and spec.substeps != "auto":
+            raise SpecError(f"{k} applies to substeps = \"auto\" only (this spec sets substeps = {spec.substeps})")
     if spec.settle >= spec.duration:
         raise SpecError(f"settle = {spec.settle:g} s must be shorter than duration = {spec.duration:g} s")
     n_steps = int(round(spec.duration * spec.rate))

@@ -35,7 +35,7 @@ import numpy as np
 import pyarrow as pa
 
 from .._version import __version__
-from . import store
+from . import accuracy, store
 from ..model.metrics import Metrics
 from ..simulate import TRAJ_FIELDS, run_blocks
 from .spec import SCHEMA_VERSION, Spec
@@ -97,8 +97,38 @@ def compute_chunk(spec: Spec, chunk: Chunk, samples: np.ndarray, shared: set, de
                      _pad(cols["sample_id"], spec.chunk_size).astype(np.int32),
                      _pad(cols["scenario_index"], spec.chunk_size).astype(np.int32), spec.seed, spec.block, devices)
     metrics = {k: v[:n_real] for k, v in res.metrics._asdict().items()}
+    if spec.conditioning:
+        # the same rows at one substep more: the same compiled program (the count is a runtime
+        # value), with a persistent perturbation of the dynamics far below the accuracy certified
+        twin = run_blocks(chunk.controller, accuracy.resolved(spec, spec.run_substeps + 1).config()
+                          ._replace(record_every=0), batch,
+                          _pad(cols["sample_id"], spec.chunk_size).astype(np.int32),
+                          _pad(cols["scenario_index"], spec.chunk_size).astype(np.int32), spec.seed, spec.block,
+                          devices).metrics
+        metrics.update(conditioning_columns(metrics, {k: v[:n_real] for k, v in twin._asdict().items()}))
     traj = None if res.trajectory is None else res.trajectory[:n_real]
     return cols, {k: v[:n_real] for k, v in used.items()}, metrics, traj
+
+
+CONDITION_COLUMNS = ("rmse_spread_mm", "ill_conditioned")
+CONDITION_ATOL_MM, CONDITION_RTOL = 1e-3, 0.01
+
+
+def conditioning_columns(metrics: dict, twin: dict) -> dict:
+    """``rmse_spread_mm`` and ``ill_conditioned`` of rows from their metrics and their twin's (one substep more).
+
+    A row is ill-conditioned when the twin's RMSE differs from its own by more than
+    max(1 um, 1 %), or when only one of the two diverged: such a row's metrics depend on
+    perturbations far below the certified accuracy (an oscillating or near-unstable loop,
+    or, under bench sensors, the quantiser turning a rounding difference into another
+    noise draw), so they are not to be trusted at any step.
+    """
+    a, b = metrics["rmse_mm"].astype(np.float64), twin["rmse_mm"].astype(np.float64)
+    spread = np.abs(a - b)
+    one_diverged = metrics["diverged"].astype(bool) != twin["diverged"].astype(bool)
+    both = metrics["diverged"].astype(bool) & twin["diverged"].astype(bool)
+    ill = one_diverged | (~both & (spread > np.maximum(CONDITION_ATOL_MM, CONDITION_RTOL * np.abs(a))))
+    return {"rmse_spread_mm": np.where(both | one_diverged, np.nan, spread), "ill_conditioned": ill}
 
 
 def check_fit(spec: Spec, n_devices: int) -> None:
@@ -110,7 +140,7 @@ def check_fit(spec: Spec, n_devices: int) -> None:
     # parameter and metric columns, float64, about four live copies (columns, cast, blocks, table)
     need = spec.chunk_size * (len(column_names(spec)) + len(METRIC_COLUMNS) + 8) * 8 * 4
     if spec.record_every:  # trajectories: the program's output, the numpy copy and the long table
-        need += spec.chunk_size * (spec.config().n_steps // spec.record_every) * (len(TRAJ_FIELDS) + 3) * 8 * 3
+        need += spec.chunk_size * (spec.n_steps // spec.record_every) * (len(TRAJ_FIELDS) + 3) * 8 * 3
     try:
         avail = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     except (ValueError, OSError, AttributeError):
@@ -170,6 +200,11 @@ def run_sweep(spec: Spec, out_dir: Path | None = None, overwrite: bool = False, 
     devices = jax.local_devices() if devices is None else list(devices)
     check_fit(spec, len(devices))
     ident = identity(spec, chunk_size)
+    acc = None
+    if spec.substeps == "auto":
+        acc = _accuracy(spec, out_dir, ident, overwrite, devices, log if not quiet else None)
+        spec = accuracy.resolved(spec, acc["substeps"])
+        ident["accuracy"] = acc
     store.prepare(out_dir, ident, overwrite, clear=process_id == 0)
     tag = f"p{process_id}."
     store.remove_stale_temporaries(out_dir, tag)
@@ -187,7 +222,8 @@ def run_sweep(spec: Spec, out_dir: Path | None = None, overwrite: bool = False, 
         "schema_version": SCHEMA_VERSION, "name": spec.name, "spec_hash": spec.hash, "spec": spec.text,
         "ehss_jax": __version__, "jax": jax.__version__, "precision": spec.precision, "seed": spec.seed,
         "device_count": len(devices), "platform": devices[0].platform, "process_count": num_processes,
-        "chunk_size": chunk_size, "block": spec.block,
+        "chunk_size": chunk_size, "block": spec.block, "substeps": spec.run_substeps,
+        **({"accuracy": {k: v for k, v in acc.items() if k != "probes"}} if acc else {}),
     }
     from tqdm import tqdm
 
@@ -219,15 +255,40 @@ def run_sweep(spec: Spec, out_dir: Path | None = None, overwrite: bool = False, 
         "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "wall_s": round(wall, 2), "rows_simulated": sim_rows, "process_id": process_id,
         "ehss_jax": __version__, "jax": jax.__version__, "devices": len(devices)})
-    steps = spec.config().n_steps * spec.substeps
+    steps = spec.n_steps * spec.run_substeps
     return {
         "out_dir": str(out_dir), "rows": spec.n_rows, "rows_simulated": sim_rows, "rows_skipped": rows_done,
         "chunks": len(chunks), "chunks_this_process": len(mine), "wall_s": wall,
         "variations_per_s": sim_rows / wall if wall > 0 and sim_rows else float("nan"),
         "substeps_per_s": sim_rows * steps / wall if wall > 0 and sim_rows else float("nan"),
         "first_chunk_s": compile_s, "complete": manifest["complete"], "interrupted": interrupted,
-        "devices": len(devices),
+        "devices": len(devices), "substeps": spec.run_substeps, "accuracy": acc,
     }
+
+
+def _accuracy(spec: Spec, out_dir: Path, ident: dict, overwrite: bool, devices, log) -> dict:
+    """The accuracy check's record for this run (see :mod:`.accuracy`).
+
+    A resumed dataset keeps the count it was started with (its rows must not mix counts):
+    the check then verifies that count on the probes plus the dataset's worst rows so far,
+    and says so when it no longer meets the tolerance. A fresh run, or a rerun with
+    ``overwrite``, chooses the count, with the old dataset's worst rows among the probes.
+    """
+    existing = store.read_identity(out_dir)
+    resuming = existing is not None and existing.get("spec_hash") == ident["spec_hash"] and \
+        existing.get("chunk_size") == ident["chunk_size"] and "accuracy" in existing
+    worst = accuracy.worst_rows(out_dir, spec) if existing is not None and \
+        existing.get("spec_hash") == ident["spec_hash"] else None
+    if resuming:
+        kept = existing["accuracy"]
+        rec = accuracy.choose_substeps(spec, worst=worst, devices=devices, log=log, candidates=(kept["substeps"],))
+        if not rec["certified"] and kept["certified"]:
+            msg = (f"note: the dataset's {kept['substeps']} substeps no longer meet {spec.tolerance_um:g} um on its worst "
+                   f"rows (largest deviation {max(v or 0 for v in rec['max_dev_um'].values()):.3g} um); resuming "
+                   "at that count anyway; rerun with --overwrite to choose again")
+            print(msg, file=sys.stderr)
+        return {**kept, "resume_check": {k: v for k, v in rec.items() if k != "probes"}}
+    return accuracy.choose_substeps(spec, worst=worst, devices=devices, log=log)
 
 
 def _arrow_table(cols, used, metrics, n_real, meta_common, chunk: Chunk) -> pa.Table:
@@ -242,10 +303,10 @@ def _arrow_table(cols, used, metrics, n_real, meta_common, chunk: Chunk) -> pa.T
         arrays["map"] = pa.array(cols["map"].astype(str), pa.string())
     for k, v in used.items():
         arrays[k] = pa.array(v.astype(np.float64), pa.float64())
-    for k in METRIC_COLUMNS:
+    for k in METRIC_COLUMNS + tuple(c for c in CONDITION_COLUMNS if c in metrics):
         v = metrics[k]
-        arrays[k] = pa.array(v.astype(bool), pa.bool_()) if k in ("diverged", "theta_at_bound") else \
-            pa.array(v.astype(np.float64), pa.float64())
+        arrays[k] = pa.array(v.astype(bool), pa.bool_()) if k in ("diverged", "theta_at_bound", "ill_conditioned") \
+            else pa.array(v.astype(np.float64), pa.float64())
     table = pa.table(arrays)
     meta = {**meta_common, "chunk": chunk.index, "controller": chunk.controller, "rows": [chunk.start, chunk.stop]}
     return table.replace_schema_metadata({b"ehss": json.dumps(meta).encode()})

@@ -28,11 +28,14 @@ METRIC_COLUMNS = ("ptp_mm", "mse_mm2", "rmse_mm", "me_mm", "sigma_mm", "mean_mm"
 CHUNK, BLOCK, RECORD_EVERY = 8, 4, 5
 
 
-def table_spec(setup: Setup, config: SimConfig = SimConfig(), seed: int = 0, record_every: int = RECORD_EVERY) -> Spec:
+def table_spec(setup: Setup, config: SimConfig = SimConfig(), seed: int = 0, record_every: int = RECORD_EVERY,
+               substeps: int | str | None = None, tolerance_um: float = 1.0, controllers=None, scenarios=None) -> Spec:
     """The sweep spec of Table 2 for ``setup`` (its gains, parameters and sensors) and ``config``.
 
     Every parameter of ``setup`` that differs from the class defaults (with the sensor
     preset that matches, if any) becomes a fixed value of the spec, as ``--set`` would.
+    ``substeps``: "auto" or a count (default: ``config.substeps``). ``controllers`` and
+    ``scenarios`` ([(id, Scenario)]) narrow it to some of the table's rows.
     """
     sensors = next((name for name, pr in SENSOR_PRESETS.items() if tuple(map(float, setup.sensors)) ==
                     tuple(map(float, pr))), "bench")
@@ -43,9 +46,11 @@ def table_spec(setup: Setup, config: SimConfig = SimConfig(), seed: int = 0, rec
     n = config.n_steps
     rec = record_every if record_every and n % record_every == 0 else 0
     return Spec(name="paper_table2", text="", seed=seed, precision=config.precision, duration=config.duration,
-                settle=float(setup.scenario.settle), rate=config.rate, substeps=config.substeps, record_every=rec,
-                chunk_size=CHUNK, block=BLOCK, sensors=sensors, controllers=list(NAMES),
-                gains={c: setup.gains(c) for c in NAMES}, scenarios=list(SCENARIOS.items()), fixed=fixed,
+                settle=float(setup.scenario.settle), rate=config.rate,
+                substeps=config.substeps if substeps is None else substeps, record_every=rec,
+                tolerance_um=tolerance_um, chunk_size=CHUNK, block=BLOCK, sensors=sensors,
+                controllers=list(controllers or NAMES), gains={c: setup.gains(c) for c in NAMES},
+                scenarios=list(scenarios or SCENARIOS.items()), fixed=fixed,
                 description="Table 2 of Enyan & Ruiz Paez (2023) in simulation, nominal plant")
 
 
@@ -55,9 +60,14 @@ def run_spec_table(spec: Spec, devices=None, trajectories: bool = False):
     With ``trajectories``, the recorded ones as a long DataFrame as in a dataset's
     ``_trajectories/`` (None unless the spec records them or when not asked for).
     """
+    from . import accuracy
     from .sweep import compute_chunk, plan_chunks, trajectory_table
     from .variations import plant_samples, shared_columns
 
+    check = None
+    if spec.substeps == "auto":
+        check = accuracy.choose_substeps(spec, devices=devices)
+        spec = accuracy.resolved(spec, check["substeps"])
     samples, shared = plant_samples(spec), shared_columns(spec)
     frames, trajs = [], []
     for c in plan_chunks(spec, spec.chunk_size):
@@ -68,6 +78,9 @@ def run_spec_table(spec: Spec, devices=None, trajectories: bool = False):
             trajs.append(trajectory_table(cols, traj, spec).to_pandas())
     df = pd.concat(frames, ignore_index=True)
     df["diverged"] = df["diverged"].astype(bool)
+    df.attrs["substeps"] = spec.run_substeps
+    if check is not None:
+        df.attrs["accuracy"] = check
     return df, (pd.concat(trajs, ignore_index=True) if trajs else None)
 
 
@@ -89,22 +102,28 @@ def paper_columns(df: pd.DataFrame) -> pd.DataFrame:
                            else col.map({c: i for i, c in enumerate(NAMES)}), kind="stable").reset_index(drop=True)
 
 
-def run_table(setup: Setup, config: SimConfig = SimConfig(), seed: int = 0):
+def run_table(setup: Setup, config: SimConfig = SimConfig(), seed: int = 0, substeps: int | str | None = "auto",
+              tolerance_um: float = 1.0):
     """Simulate every (scenario, controller) pair of Table 2.
 
     Noise keys are the sweep's row keys (sample 0, the scenario's index): the three
-    controllers see the same noise.
+    controllers see the same noise. ``substeps``: "auto" (the default: the accuracy
+    check on the table's own rows chooses) or a count (None: ``config.substeps``).
 
     Returns:
-        (DataFrame with one row per pair, our metrics and the paper's, timing dict).
+        (DataFrame with one row per pair, our metrics and the paper's, dict of timing,
+        the substeps used and the accuracy check's summary).
     """
     import jax
 
     t0 = time.perf_counter()
     # one device: a row's value does not depend on where its block runs, and 15 rows do not repay
     # compiling each controller's block program once more per device
-    df, _ = run_spec_table(table_spec(setup, config, seed), devices=jax.local_devices()[:1])
-    return paper_columns(df), {"wall_s": time.perf_counter() - t0}
+    df, _ = run_spec_table(table_spec(setup, config, seed, substeps=substeps, tolerance_um=tolerance_um), devices=jax.local_devices()[:1])
+    info = {"wall_s": time.perf_counter() - t0, "substeps": df.attrs["substeps"]}
+    if "accuracy" in df.attrs:
+        info["accuracy"] = {k: v for k, v in df.attrs["accuracy"].items() if k != "probes"}
+    return paper_columns(df), info
 
 
 def ordering(df: pd.DataFrame) -> dict[str, bool]:

@@ -130,7 +130,7 @@ def tune_config(spec: Spec) -> TuneConfig:
     for n in t.get("bounds", {}):
         if n not in names:
             raise SpecError(f"tune.bounds.{n}: not a tuned gain ({', '.join(names)})")
-    n_steps = spec.config().n_steps
+    n_steps = spec.n_steps
     if cfg.mode == "reverse":
         if cfg.checkpoint_every == 0:
             cfg.checkpoint_every = _divisor_near(n_steps, math.sqrt(n_steps))
@@ -249,6 +249,12 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
     import pandas as pd
 
     out_dir = Path(out_dir) if out_dir else Path("results") / "tune" / spec.name
+    check = None
+    if spec.substeps == "auto":  # the accuracy check over the training box, before any gradient
+        from . import accuracy
+
+        check = accuracy.choose_substeps(spec, log=None if quiet else log)
+        spec = accuracy.resolved(spec, check["substeps"])
     config = spec.config()._replace(checkpoint_every=cfg.checkpoint_every if cfg.mode == "reverse" else 0)
     dtype = np.float64 if spec.precision == "float64" else np.float32
     train = make_batch(spec, spec.seed, spec.n_samples)
@@ -321,6 +327,8 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
         "peak_bytes_forward": mem["forward_bytes"], "gains_before": {n: cfg.init[n] for n in cfg.gains},
         "gains_after": tuned, "spec_hash": spec.hash, "ehss_jax": __version__, "jax": jax.__version__,
         "date": datetime.date.today().isoformat(), "train_runs": n_train, "validation_runs": n_val,
+        "substeps": spec.run_substeps,
+        **({"accuracy": {k: v for k, v in check.items() if k != "probes"}} if check else {}),
     }
     out_dir.mkdir(parents=True, exist_ok=True)
     from ..model.params import Setup

@@ -1,0 +1,274 @@
+"""The accuracy check behind ``substeps = "auto"``: the fewest plant substeps that meet a tolerance.
+
+Before a sweep runs, a set of probe rows is simulated at a candidate substep count n
+and at 8n. The candidate is accepted when, for every probe of every controller, the
+largest deviation of the position y between the two runs, over the whole run, is at
+most ``tolerance_um``. The candidates are tried from the smallest up.
+
+What the check assumes, and how it guards against being fooled:
+
+* **Probes.** For every controller: two directed corners of the spec's box on every
+  scenario, the stiff one (largest bulk modulus, bristle stiffness and Stribeck peak,
+  smallest mass, damping and leakage, fastest valve) and the least damped one (the same
+  with the slowest valve and the least bristle damping); random corners of the box;
+  rows drawn from the spec's own design; and, on a resume or rerun, the worst rows the
+  dataset holds. The box of a distribution is its support, or its central 99.9 % where
+  the support is unbounded; the box of a grid axis is its range.
+* **Integration error, not noise.** The probes run with the position quantiser and the
+  sensor noise off: under the 1 um quantiser two runs that differ only by rounding
+  behave like two noise draws, which would make any count look wrong. The random load,
+  a deterministic function of the row's key, is kept.
+* **Ill-conditioned probes.** A loop that oscillates or sits near instability amplifies
+  any perturbation, whatever the step. Each probe is also run at 8n + 1 substeps: a
+  persistent perturbation of the dynamics far below the candidate's own error (the
+  scheme's error at 8n is about 8^-4 of that at n). When the two references differ by
+  more than ``REF_MARGIN`` times the tolerance, the reference cannot certify that
+  tolerance, and the probe is ill-conditioned: it is reported and left out of the
+  decision (no count would pass it, and its metrics are not to be trusted at any count).
+  Once found ill-conditioned (or unstable), a probe stays out for the larger counts:
+  near the edge of chaos the two references agree at one count and not at the next. A 10 nm nudge of the initial position is not enough of a test: it decays in
+  a sticking phase, while the integration error persists (tried: it let through probes
+  whose references then differed by millimetres).
+* **Divergence.** A probe that diverges at 8n is an unstable plant (reported, left
+  out); one that diverges at n only fails the candidate.
+
+A probe set that no candidate up to ``CANDIDATES[-1]`` (or the spec's ``substeps_max``)
+satisfies gives that largest count with ``certified = False``; the sweep says so and
+records the deviation it measured there, so the dataset states its own accuracy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import jax
+import numpy as np
+
+from ..simulate import TRAJ_FIELDS, run_blocks
+from .schema import RATIO_FIELD
+from .variations import column_names, plant_samples, rows, setup_from_columns
+
+CANDIDATES = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64)
+REF_FACTOR = 8
+PROBE_BLOCK = 32
+N_RANDOM_CORNERS = 16
+N_DESIGN_ROWS = 16
+N_WORST = 8
+REF_MARGIN = 0.25  # a reference certifies a tolerance only when its own spread is within this share of it
+
+# For the directed corners: the end of each parameter's range that makes the plant stiffer
+# (+1: high end, -1: low end). Parameters not named take their high end.
+STIFF_END = {
+    "plant.m": -1, "plant.beta": +1, "plant.Ct": -1, "plant.B": -1, "plant.tau_v": -1,
+    "friction.sigma0": +1, "friction.sigma1": +1, "friction.sigma2": -1, "friction.Fc": +1,
+    "friction.Fs": +1, RATIO_FIELD: +1, "friction.vs": -1,
+}
+# The least damped corner differs from the stiff one in these: a slow valve (phase lag) and
+# little bristle damping.
+LEAST_DAMPED = {**STIFF_END, "plant.tau_v": +1, "friction.sigma1": -1}
+
+_Y = TRAJ_FIELDS.index("y")
+
+
+def box(spec) -> dict[str, tuple[float, float]]:
+    """(low, high) of every parameter the spec varies (distributions and grid axes)."""
+    out: dict[str, tuple[float, float]] = {}
+    for p, d in spec.dists:
+        lo, hi = d.support()
+        if d.kind in ("normal", "lognormal"):  # unbounded (lognormal: above): the central 99.9 %
+            lo, hi = (float(v) for v in d.ppf(np.array([0.0005, 0.9995])))
+        out[p] = (float(lo), float(hi))
+    for _, grids in spec.blocks:
+        for p, _, vals in grids:
+            lo, hi = float(np.min(vals)), float(np.max(vals))
+            if p in out:
+                lo, hi = min(lo, out[p][0]), max(hi, out[p][1])
+            out[p] = (lo, hi)
+    return out
+
+
+def _corner(bx, ends: dict) -> dict:
+    return {p: (hi if ends.get(p, +1) > 0 else lo) for p, (lo, hi) in bx.items()}
+
+
+def probe_rows(spec, worst: dict | None = None) -> dict[str, tuple[dict, list[str]]]:
+    """Per controller: the probe rows' columns (as :func:`variations.rows` gives them) and labels.
+
+    Args:
+        worst: optional {controller: columns} of dataset rows to include (the worst so far).
+    """
+    bx = box(spec)
+    rng = np.random.default_rng(spec.seed + 7919)
+    n_scen, per = len(spec.scenarios), spec.rows_per_controller
+    plants: list[tuple[str, dict, int | None]] = []  # (label, overrides, scenario index or None: all)
+    if bx:
+        plants.append(("stiff corner", _corner(bx, STIFF_END), None))
+        plants.append(("least-damped corner", _corner(bx, LEAST_DAMPED), None))
+        names = sorted(bx)
+        for i in range(N_RANDOM_CORNERS):
+            bits = rng.integers(0, 2, len(names))
+            plants.append((f"random corner {i}", {p: bx[p][b] for p, b in zip(names, bits)}, i % n_scen))
+    out = {}
+    samples = plant_samples(spec)
+    for ci, ctrl in enumerate(spec.controllers):
+        parts, labels = [], []
+        for label, over, si in plants:
+            scen = range(n_scen) if si is None else [si]
+            for s in scen:
+                r = ci * per + s * spec.n_plants  # the first plant of scenario s: a template row
+                c = rows(spec, r, r + 1, samples)
+                for p, v in over.items():
+                    c[p] = np.array([v])
+                parts.append(c)
+                labels.append(f"{label}, {spec.scenarios[s][0]}")
+        picks = rng.choice(per, size=min(N_DESIGN_ROWS, per), replace=False)
+        for j in np.sort(picks):
+            r = ci * per + int(j)
+            c = rows(spec, r, r + 1, samples)
+            parts.append(c)
+            labels.append(f"design row {r}, {c['scenario'][0]}")
+        if worst and ctrl in worst:
+            w = worst[ctrl]
+            for j in range(len(w["variation_id"])):
+                parts.append({k: np.asarray(v)[j:j + 1] for k, v in w.items()})
+                labels.append(f"worst row {int(w['variation_id'][j])}, {w['scenario'][j]}")
+        cols = {k: np.concatenate([np.asarray(p[k]) for p in parts]) for k in parts[0]}
+        if RATIO_FIELD in cols:  # Fs follows Fc and the ratio wherever the ratio is set
+            ratio = cols[RATIO_FIELD]
+            cols["friction.Fs"] = np.where(np.isnan(ratio), cols["friction.Fs"], cols["friction.Fc"] * ratio)
+        # integration error, not noise: quantiser and sensor noise off (see the module docstring)
+        n = len(labels)
+        cols["sensors.pos_quant"] = np.zeros(n)
+        cols["sensors.pos_noise"] = np.zeros(n)
+        cols["sensors.p_noise"] = np.zeros(n)
+        out[ctrl] = (cols, labels)
+    return out
+
+
+def worst_rows(out_dir, spec, k: int = N_WORST) -> dict | None:
+    """{controller: columns} of the dataset's k highest-RMSE rows per controller (None if no dataset)."""
+    from pathlib import Path
+
+    import pandas as pd
+
+    out_dir = Path(out_dir)
+    if not any(out_dir.glob("part-*.parquet")):
+        return None
+    want = ["variation_id", "sample_id", "scenario_index", "controller", "scenario", "rmse_mm"] + column_names(spec)
+    try:
+        df = pd.read_parquet(out_dir, columns=want)
+    except Exception:  # a dataset of another spec: nothing to learn from it
+        return None
+    out = {}
+    for ctrl, g in df.groupby("controller", sort=False):
+        top = g.sort_values("rmse_mm", ascending=False, na_position="last").head(k)
+        out[ctrl] = {c: top[c].to_numpy() for c in want if c != "rmse_mm"}
+    return out
+
+
+def _run(spec, ctrl, cols, n_sub, devices):
+    dtype = np.float64 if spec.precision == "float64" else np.float32
+    n = len(cols["variation_id"])
+    pad = (-n) % PROBE_BLOCK
+
+    def padded(a):
+        a = np.asarray(a)
+        return np.concatenate([a, np.repeat(a[-1:], pad, axis=0)]) if pad else a
+
+    params = {k: padded(v).astype(dtype) for k, v in cols.items() if k in column_names(spec)}
+    setup = setup_from_columns(params, ctrl)
+    batch = (setup.gains(ctrl), setup.params, setup.scenario, setup.model)
+    cfg = resolved(spec, n_sub).config()._replace(record_every=1)
+    res = run_blocks(ctrl, cfg, batch, padded(cols["sample_id"]).astype(np.int32),
+                     padded(cols["scenario_index"]).astype(np.int32), spec.seed, PROBE_BLOCK, devices)
+    y = np.asarray(res.trajectory[:n, :, _Y], dtype=np.float64)
+    return y, np.asarray(res.metrics.diverged[:n])
+
+
+def _max_dev_um(a, b):
+    d = np.abs(a - b)
+    d = np.where(np.isfinite(d), d, np.inf)
+    return 1e6 * d.max(axis=1)
+
+
+def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None = None, devices=None,
+                    log=None, candidates=CANDIDATES, max_substeps: int | None = None) -> dict:
+    """Run the accuracy check; returns a JSON-able record with the chosen ``substeps``.
+
+    The record holds the tolerance, the chosen count, whether it is certified, the
+    largest deviation per controller at the chosen count, every probe's label and
+    deviation, and the ill-conditioned and unstable probes.
+    """
+    tol = spec.tolerance_um if tolerance_um is None else tolerance_um
+    max_substeps = spec.substeps_max if max_substeps is None else max_substeps
+    devices = jax.local_devices() if devices is None else list(devices)
+    t0 = time.perf_counter()
+    probes = probe_rows(spec, worst)
+    cache: dict = {}
+
+    def y_at(ctrl, n):
+        if (ctrl, n) not in cache:
+            cache[ctrl, n] = _run(spec, ctrl, probes[ctrl][0], n, devices)
+        return cache[ctrl, n]
+
+    # an ill-conditioned or unstable probe stays out once found so (see the module docstring)
+    excluded = {c: np.zeros(len(probes[c][1]), bool) for c in spec.controllers}
+    report = {}
+    chosen, certified = None, False
+    if max_substeps is not None:
+        candidates = tuple(n for n in candidates if n <= max_substeps) or (max_substeps,)
+    for n in candidates:
+        ok_all, worst_dev = True, {}
+        for ctrl in spec.controllers:
+            y_n, div_n = y_at(ctrl, n)
+            y_ref, div_ref = y_at(ctrl, REF_FACTOR * n)
+            y_pert, _ = y_at(ctrl, REF_FACTOR * n + 1)
+            spread = _max_dev_um(y_ref, y_pert)
+            dev = _max_dev_um(y_n, y_ref)
+            prev = report.get(ctrl)
+            unstable = div_ref | (prev["unstable"] if prev else False)
+            ill = ~unstable & ((spread > REF_MARGIN * tol) | (prev["ill"] if prev else False))
+            use = ~unstable & ~ill
+            excluded[ctrl] = ~use
+            worst_dev[ctrl] = float(dev[use].max()) if use.any() else 0.0
+            report[ctrl] = {"dev_um": dev, "spread_um": spread, "unstable": unstable, "ill": ill}
+            if use.any() and worst_dev[ctrl] > tol:
+                ok_all = False
+        if log:
+            log(f"accuracy check: {n} substeps, largest deviation from {REF_FACTOR * n}: " +
+                ", ".join(f"{c} {v:.3g} um" for c, v in worst_dev.items()) + f" (tolerance {tol:g} um)")
+        chosen = n
+        if ok_all:
+            certified = True
+            break
+    probes_out = []
+    for ctrl in spec.controllers:
+        cols, labels = probes[ctrl]
+        r = report[ctrl]
+        for i, lab in enumerate(labels):
+            probes_out.append({
+                "controller": ctrl, "probe": lab, "variation_id": int(cols["variation_id"][i]),
+                "dev_um": _json_float(r["dev_um"][i]), "perturbation_spread_um": _json_float(r["spread_um"][i]),
+                "ill_conditioned": bool(r["ill"][i]), "unstable": bool(r["unstable"][i]),
+            })
+    return {
+        "substeps": int(chosen), "tolerance_um": float(tol), "certified": certified, "reference_factor": REF_FACTOR,
+        "max_dev_um": {c: _json_float(np.max(np.where(~excluded[c], report[c]["dev_um"], 0.0))) for c in spec.controllers},
+        "n_probes": {c: len(probes[c][1]) for c in spec.controllers},
+        "n_ill_conditioned": {c: int(report[c]["ill"].sum()) for c in spec.controllers},
+        "n_unstable": {c: int(report[c]["unstable"].sum()) for c in spec.controllers},
+        "perturbation": f"{REF_FACTOR}n+1 substeps against {REF_FACTOR}n", "sensors": "quantiser and sensor noise off", "seconds": round(time.perf_counter() - t0, 2),
+        "probes": probes_out,
+    }
+
+
+def _json_float(x) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def resolved(spec, substeps: int):
+    """A copy of ``spec`` that runs at ``substeps`` (its identity, hash included, unchanged)."""
+    return dataclasses.replace(spec, substeps_run=int(substeps))

@@ -1,0 +1,204 @@
+"""substeps = "auto": the accuracy check picks the fewest substeps meeting the tolerance, and is checked
+here against runs it did not make (40 substeps, the plain single-run entry point)."""
+
+import json
+
+import jax
+import numpy as np
+import pandas as pd
+import pytest
+
+import ehss_jax as E
+from ehss_jax import cli
+from ehss_jax.experiments import accuracy
+from ehss_jax.experiments.schema import SpecError
+from ehss_jax.experiments.spec import parse_spec
+from ehss_jax.experiments.sweep import run_sweep
+from ehss_jax.experiments.variations import rows, setup_from_columns
+from ehss_jax.experiments import store
+from ehss_jax.simulate import TRAJ_FIELDS, row_key, simulate_jit
+
+# A stiff plant (20 kg, beta 1.4e9, 200 Hz valve, sigma0 1e8) under BSC at a 500 Hz control
+# rate: 2 ms samples, so a few substeps are far too coarse (measured: 11 um at 2, 0.85 at 4).
+STIFF = """
+name = "stiff"
+precision = "float64"
+duration = 1.0
+settle = 0.2
+rate = 500.0
+sensors = "clean"
+substeps = "auto"
+controllers = ["bsc"]
+scenarios = ["s30_050"]
+chunk_size = 4
+block = 4
+record_every = 1
+[params.plant]
+m = 20.0
+beta = 1.4e9
+tau_v = 7.958e-4
+[params.friction]
+sigma0 = 1e8
+"""
+
+# A benign box for the sweep-level check (every row well-conditioned).
+BOX = """
+name = "box"
+seed = 3
+precision = "float64"
+duration = 1.0
+settle = 0.2
+sensors = "clean"
+substeps = "auto"
+tolerance_um = 0.5
+controllers = ["bsc"]
+scenarios = ["s30_050"]
+chunk_size = 4
+block = 4
+record_every = 1
+[sampling]
+design = "sobol"
+n = 4
+[params.plant]
+m = { dist = "uniform", low = 36.0, high = 44.0 }
+[params.friction]
+sigma0 = { dist = "loguniform", low = 1e5, high = 1e6 }
+"""
+
+
+def _y(spec, n_sub, row=0):
+    """y(t) of one row by the plain jitted single run (not the check's batched path), at n_sub substeps."""
+    cols = rows(spec, row, row + 1)
+    setup = setup_from_columns({k: v[0] for k, v in cols.items() if isinstance(v[0], float)}, spec.controllers[0])
+    ctrl = spec.controllers[0]
+    cfg = E.SimConfig(duration=spec.duration, rate=spec.rate, substeps=n_sub, precision=spec.precision, record_every=1)
+    key = row_key(spec.seed, int(cols["sample_id"][0]), int(cols["scenario_index"][0]))
+    res = simulate_jit(ctrl, setup.gains(ctrl), setup.params, setup.scenario, key, cfg, setup.model)
+    return np.asarray(res.trajectory)[:, TRAJ_FIELDS.index("y")]
+
+
+def test_auto_picks_more_where_two_substeps_are_not_enough():
+    spec = parse_spec(STIFF)
+    rec = accuracy.choose_substeps(spec)
+    assert rec["certified"] and rec["substeps"] > 2
+    # the claim, checked independently against 40 substeps by the single-run path
+    y40 = _y(spec, 40)
+    assert 1e6 * np.max(np.abs(_y(spec, 2) - y40)) > 1.0, "2 substeps should really miss 1 um here"
+    assert 1e6 * np.max(np.abs(_y(spec, rec["substeps"]) - y40)) <= 1.0
+    # and a count below the chosen one misses the tolerance against its 8x reference
+    below = [p for p in accuracy.CANDIDATES if p < rec["substeps"]][-1]
+    assert 1e6 * np.max(np.abs(_y(spec, below) - _y(spec, 8 * below))) > 1.0
+
+
+def test_auto_sweep_rows_are_within_the_tolerance_of_40_substeps(tmp_path):
+    info = run_sweep(parse_spec(BOX), tmp_path / "auto", quiet=True)
+    ref = run_sweep(parse_spec(BOX.replace('substeps = "auto"\ntolerance_um = 0.5', "substeps = 40")),
+                    tmp_path / "forty", quiet=True)
+    assert info["accuracy"]["certified"] and info["substeps"] == info["accuracy"]["substeps"]
+    assert ref["accuracy"] is None and ref["substeps"] == 40
+    ta = store.read_trajectories(tmp_path / "auto").sort_values(["variation_id", "t"])
+    tb = store.read_trajectories(tmp_path / "forty").sort_values(["variation_id", "t"])
+    dev = np.abs(ta["y"].to_numpy() - tb["y"].to_numpy())
+    assert len(ta) == len(tb) == 4 * 1000 and 1e6 * dev.max() <= 0.5
+    a = pd.read_parquet(tmp_path / "auto").sort_values("variation_id")
+    b = pd.read_parquet(tmp_path / "forty").sort_values("variation_id")
+    np.testing.assert_allclose(a["rmse_mm"], b["rmse_mm"], rtol=0, atol=0.5e-3)
+
+
+def test_the_choice_is_recorded_and_a_resume_keeps_it(tmp_path, capsys):
+    p = tmp_path / "box.toml"
+    p.write_text(BOX)
+    assert cli.main(["sweep", str(p), "--out", str(tmp_path / "d"), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    ident = json.loads((tmp_path / "d" / "_dataset.json").read_text())
+    acc = ident["accuracy"]
+    assert f"substeps auto: {acc['substeps']} (certified" in out
+    assert acc["tolerance_um"] == 0.5 and acc["reference_factor"] == 8
+    assert len(acc["probes"]) == acc["n_probes"]["bsc"] >= 4 + 4  # 4 design rows, corners of a 2-d box
+    assert {"stiff corner, s30_050", "least-damped corner, s30_050"} <= {q["probe"] for q in acc["probes"]}
+    import pyarrow.parquet as pq
+
+    meta = json.loads(pq.read_schema(tmp_path / "d" / "part-000000.parquet").metadata[b"ehss"])
+    assert meta["substeps"] == acc["substeps"] and meta["accuracy"]["certified"]
+    # a rerun of the finished dataset keeps its count and checks it again on its worst rows
+    assert cli.main(["sweep", str(p), "--out", str(tmp_path / "d"), "--quiet"]) == 0
+    again = json.loads((tmp_path / "d" / "_dataset.json").read_text())["accuracy"]
+    assert again["substeps"] == acc["substeps"]
+    worst = [q for q in again["resume_check"]["n_probes"].values()][0]
+    assert worst > acc["n_probes"]["bsc"]  # the dataset's worst rows joined the probes
+
+
+def test_probes_cover_the_box_corners():
+    spec = parse_spec(BOX)
+    bx = accuracy.box(spec)
+    assert bx["plant.m"] == (36.0, 44.0) and bx["friction.sigma0"] == (1e5, 1e6)
+    cols, labels = accuracy.probe_rows(spec)["bsc"]
+    stiff = labels.index("stiff corner, s30_050")
+    assert cols["plant.m"][stiff] == 36.0 and cols["friction.sigma0"][stiff] == 1e6
+    # integration error, not noise: quantiser and sensor noise are off on every probe
+    assert not cols["sensors.pos_quant"].any() and not cols["sensors.pos_noise"].any()
+    # an unbounded distribution's box is its central 99.9 % (z = 3.2905)
+    n = parse_spec(BOX.replace('m = { dist = "uniform", low = 36.0, high = 44.0 }',
+                               'm = { dist = "lognormal", median = 40.0, sigma = 0.1 }'))
+    lo, hi = accuracy.box(n)["plant.m"]
+    assert lo == pytest.approx(40.0 * np.exp(-0.32905), rel=1e-4) and hi == pytest.approx(40.0 * np.exp(0.32905), rel=1e-4)
+
+
+@pytest.mark.parametrize("line, field", [
+    ('substeps = "fast"', "substeps"),
+    ("substeps = 0", "substeps"),
+    ('substeps = "auto"\ntolerance_um = 0.0', "tolerance_um"),
+    ("substeps = 4\ntolerance_um = 1.0", "tolerance_um"),
+    ('substeps = "auto"\nsubsteps_max = 0', "substeps_max"),
+])
+def test_bad_substeps_settings_name_the_field(line, field):
+    text = BOX.replace('substeps = "auto"\ntolerance_um = 0.5', line)
+    with pytest.raises(SpecError, match=field):
+        parse_spec(text)
+
+
+def test_simulate_reports_its_substeps_and_accuracy(capsys):
+    assert cli.main(["simulate", "--controller", "pid", "--duration", "0.5", "--sensors", "clean",
+                     "--precision", "float64"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["accuracy"]["certified"] and out["accuracy"]["max_dev_um"] <= 1.0
+    assert out["substeps"] in accuracy.CANDIDATES
+    assert cli.main(["simulate", "--controller", "pid", "--duration", "0.5", "--substeps", "7"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["substeps"] == 7 and "accuracy" not in out
+    assert cli.main(["simulate", "--controller", "pid", "--substeps", "many"]) == 2
+    assert "--substeps" in capsys.readouterr().err
+
+
+def test_runtime_and_static_substep_counts_agree():
+    """The block program takes the count at run time; the single run compiles it in."""
+    spec = parse_spec(STIFF.replace('substeps = "auto"', "substeps = 3"))
+    ta = _y(spec, 3)
+    cols = rows(spec, 0, 1)
+    from ehss_jax.simulate import run_blocks
+
+    setup = setup_from_columns({k: np.repeat(v, 4) for k, v in cols.items() if isinstance(v[0], float)}, "bsc")
+    res = run_blocks("bsc", spec.config(), (setup.gains("bsc"), setup.params, setup.scenario, setup.model),
+                     np.zeros(4, np.int32), np.zeros(4, np.int32), spec.seed, 4, jax.local_devices()[:1])
+    tb = res.trajectory[0, :, TRAJ_FIELDS.index("y")]
+    np.testing.assert_allclose(tb, ta, rtol=0, atol=1e-12)
+
+
+def test_conditioning_flags_rows_whose_rmse_moves_with_one_substep_more(tmp_path):
+    """The flag, recomputed here from two plain sweeps at n and n + 1 substeps."""
+    text = BOX.replace('substeps = "auto"\ntolerance_um = 0.5', "substeps = 2\nconditioning = true")
+    text = text.replace('sensors = "clean"', 'sensors = "bench"').replace("record_every = 1\n", "")
+    text = text.replace('controllers = ["bsc"]', 'controllers = ["pid", "bsc"]')
+    text = text.replace('high = 44.0', 'high = 300.0').replace('low = 1e5, high = 1e6', 'low = 1e4, high = 1e8')
+    run_sweep(parse_spec(text), tmp_path / "c", quiet=True)
+    plain = text.replace("conditioning = true\n", "")
+    run_sweep(parse_spec(plain), tmp_path / "n2", quiet=True)
+    run_sweep(parse_spec(plain.replace("substeps = 2", "substeps = 3")), tmp_path / "n3", quiet=True)
+    c, a, b = (pd.read_parquet(tmp_path / d).sort_values("variation_id").reset_index(drop=True) for d in ("c", "n2", "n3"))
+    np.testing.assert_array_equal(c["rmse_mm"], a["rmse_mm"])  # the flagged dataset's own rows are the plain ones
+    spread = np.abs(a["rmse_mm"] - b["rmse_mm"])
+    ok = ~a["diverged"] & ~b["diverged"]
+    np.testing.assert_allclose(c["rmse_spread_mm"][ok], spread[ok], rtol=0, atol=0)
+    want = (a["diverged"] != b["diverged"]) | (ok & (spread > np.maximum(1e-3, 0.01 * a["rmse_mm"])))
+    np.testing.assert_array_equal(c["ill_conditioned"].to_numpy(), want.to_numpy())
+    assert c["ill_conditioned"].dtype == bool and "ill_conditioned" not in a.columns
