@@ -9,7 +9,7 @@ multi-core CPU call :func:`configure_cpu` before the first JAX computation (the 
 command does).
 """
 
-from ._platform import configure_cpu, enable_x64
+from ._platform import configure_cpu, enable_x64, use_compilation_cache
 from ._version import __version__  # noqa: F401  (the package version)
 
 
@@ -38,5 +38,6 @@ __all__ = [
     "BSCGains", "CONTROLLERS", "configure_cpu", "FrictionParams", "LABELS", "LoadParams", "Metrics", "Model", "PAPER_TABLE2",
     "PIDGains", "Params", "PlantParams", "Result", "SCENARIOS", "SENSOR_PRESETS", "Scenario", "SensorParams",
     "Setup", "SimConfig", "WFCGains", "broadcast_batch", "enable_x64", "paper", "simulate", "simulate_batch",
+    "use_compilation_cache",
     "simulate_jit",
 ]

@@ -78,6 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gains", metavar="FILE.json", action="append", default=[],
                    help="gains file applied over the spec's gains (repeatable, later files win)")
     p.add_argument("--precision", choices=("float32", "float64"), help="overrides the spec")
+    p.add_argument("--conditioning", action="store_true",
+                   help="also run every row at one substep more and flag ill-conditioned rows (about 2x the cost)")
     p.add_argument("--coordinator", metavar="HOST:PORT", help="jax.distributed coordinator (multi-host)")
     p.add_argument("--num-processes", type=int, default=1, help="processes in a multi-host run (default 1)")
     p.add_argument("--process-id", type=int, default=0, help="this process's index in [0, num-processes)")
@@ -273,7 +275,8 @@ def cmd_sweep(args) -> int:
     if args.num_processes > 1 and args.overwrite:
         raise UsageError("--overwrite is not supported with several processes: clear the directory first")
     spec = load_spec(args.spec, overrides={"chunk_size": args.chunk_size, "precision": args.precision,
-                                           "out": args.out}, gains_files=args.gains)
+                                           "out": args.out, "conditioning": True if args.conditioning else None},
+                     gains_files=args.gains)
     if spec.tune is not None:
         raise UsageError(f"{args.spec} is a tune spec (it has a [tune] table): run it with 'ehss tune'")
     if spec.precision == "float64":
@@ -316,10 +319,14 @@ def cmd_sweep(args) -> int:
         print(_accuracy_line(info["accuracy"]))
     if info["complete"]:
         print(f"summary (RMSE spec {spec.rmse_spec_mm:g} mm):")
-        print(f"  {'controller':<10}{'runs':>8}{'median RMSE':>14}{'p95 RMSE':>12}{'under spec':>12}{'diverged':>10}")
-        for r in summarize(out_dir, spec.rmse_spec_mm):
+        summary = summarize(out_dir, spec.rmse_spec_mm)
+        cond = "ill_conditioned" in summary[0]
+        print(f"  {'controller':<10}{'runs':>8}{'median RMSE':>14}{'p95 RMSE':>12}{'under spec':>12}{'diverged':>10}"
+              + (f"{'ill-conditioned':>17}" if cond else ""))
+        for r in summary:
             print(f"  {r['controller']:<10}{r['runs']:>8}{r['median_rmse_mm']:>11.4g} mm{r['p95_rmse_mm']:>9.4g} mm"
-                  f"{100 * r['share_under_spec']:>11.1f}%{r['diverged']:>10}")
+                  f"{100 * r['share_under_spec']:>11.1f}%{r['diverged']:>10}"
+                  + (f"{r['ill_conditioned']:>17}" if cond else ""))
     else:
         print("this process's chunks are done; the dataset is complete when every process has finished")
     print(f"dataset: {out_dir}")

@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _retarget
 from .model import metrics as met
 from .model import noise as noise_mod
 from .model import plant as plant_mod
@@ -306,7 +307,8 @@ def run_blocks(controller, config, batch, sample_ids, scenario_ids, seed, block,
         devices: where the blocks go (default: every local device).
 
     Blocks go round-robin to the devices; dispatch is asynchronous, so the devices compute
-    concurrently while this loop places the next blocks.
+    concurrently while this loop places the next blocks. The block program is compiled once
+    (for the first device) and loaded onto the others (:mod:`ehss_jax._retarget`).
     """
     devices = jax.local_devices() if devices is None else devices
     placements = [jax.sharding.SingleDeviceSharding(d) for d in devices]
@@ -314,11 +316,13 @@ def run_blocks(controller, config, batch, sample_ids, scenario_ids, seed, block,
     n = len(sample_ids)
     if n % block:
         raise ValueError(f"rows ({n}) must be a multiple of block ({block})")
+    static = (controller, config._replace(substeps=None))
     outs = []
     for j, b0 in enumerate(range(0, n, block)):
         part = jax.tree_util.tree_map(lambda x: x[b0:b0 + block] if x.ndim else x, host)
-        part = jax.device_put(part, placements[j % len(placements)])
-        outs.append(block_program(controller, config, *part, seed))
+        dev = devices[j % len(devices)]
+        args = (*jax.device_put(part, placements[j % len(placements)]), seed, np.int32(config.substeps))
+        outs.append(_retarget.executable(_block_program, static, args, dev)(*args))
     return jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *outs)
 
 

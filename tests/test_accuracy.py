@@ -202,3 +202,14 @@ def test_conditioning_flags_rows_whose_rmse_moves_with_one_substep_more(tmp_path
     want = (a["diverged"] != b["diverged"]) | (ok & (spread > np.maximum(1e-3, 0.01 * a["rmse_mm"])))
     np.testing.assert_array_equal(c["ill_conditioned"].to_numpy(), want.to_numpy())
     assert c["ill_conditioned"].dtype == bool and "ill_conditioned" not in a.columns
+
+
+def test_sweep_conditioning_flag_adds_the_columns_and_the_summary_count(tmp_path, capsys):
+    p = tmp_path / "box.toml"
+    p.write_text(BOX.replace('substeps = "auto"\ntolerance_um = 0.5', "substeps = 2").replace("record_every = 1\n", ""))
+    assert cli.main(["sweep", str(p), "--out", str(tmp_path / "c"), "--quiet", "--conditioning"]) == 0
+    out = capsys.readouterr().out
+    assert "ill-conditioned" in out
+    df = pd.read_parquet(tmp_path / "c")
+    assert {"rmse_spread_mm", "ill_conditioned"} <= set(df.columns)
+    assert json.loads((tmp_path / "c" / "_dataset.json").read_text())["spec_hash"] != parse_spec(p.read_text()).hash

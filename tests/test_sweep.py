@@ -279,13 +279,16 @@ def test_two_processes_with_jax_distributed_equal_one(tmp_path, reference):
     assert json.loads((out / "_manifest.json").read_text())["complete"]
 
 
-def test_one_compile_per_controller_for_all_chunks(tmp_path):
-    from ehss_jax.simulate import _block_program
+def test_one_compile_per_controller_for_all_chunks_and_devices(tmp_path):
+    from ehss_jax import _retarget
 
     spec = parse_spec(SPEC.format(chunk=4).replace("duration = 0.6", "duration = 0.25"))  # a config of its own
-    before = _block_program._cache_size()
+    before = dict(_retarget.STATS)
     info = run_sweep(spec, tmp_path / "out", quiet=True)
     assert info["chunks"] == 12 and info["complete"]
-    # pid and bsc, each compiled once per local device (a block runs on the device it was
-    # placed on) for all 6 chunks; a recompile per chunk would add 10 more per device
-    assert _block_program._cache_size() - before == 2 * len(jax.local_devices())
+    # pid and bsc, each compiled once for all 6 chunks, on the first device; every other local
+    # device runs the same executable, loaded (a recompile per chunk or device would count more)
+    n_dev = len(jax.local_devices())
+    assert _retarget.STATS["compiled"] - before["compiled"] == 2
+    assert _retarget.STATS["loaded"] - before["loaded"] == 2 * (n_dev - 1)
+    assert _retarget.STATS["load_failed"] == before["load_failed"]

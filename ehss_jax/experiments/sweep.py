@@ -327,10 +327,14 @@ def trajectory_table(cols, traj: np.ndarray, spec: Spec) -> pa.Table:
 
 
 def summarize(out_dir: Path, rmse_spec_mm: float) -> list[dict]:
-    """Per controller: runs, median and 95th percentile RMSE, share under the spec, diverged count."""
+    """Per controller: runs, median and 95th percentile RMSE, share under the spec, diverged count
+    (and ill-conditioned count, when the dataset has the conditioning columns)."""
     import pandas as pd
+    import pyarrow.dataset as pads
 
-    df = pd.read_parquet(out_dir, columns=["controller", "rmse_mm", "diverged"])
+    names = set(pads.dataset(out_dir, format="parquet").schema.names)
+    cond = "ill_conditioned" in names
+    df = pd.read_parquet(out_dir, columns=["controller", "rmse_mm", "diverged"] + (["ill_conditioned"] if cond else []))
     out = []
     for ctrl, g in df.groupby("controller", sort=False):
         ok = g.loc[~g["diverged"], "rmse_mm"]
@@ -340,5 +344,6 @@ def summarize(out_dir: Path, rmse_spec_mm: float) -> list[dict]:
             "p95_rmse_mm": float(ok.quantile(0.95)) if len(ok) else math.nan,
             "share_under_spec": float((ok < rmse_spec_mm).sum() / len(g)),
             "diverged": int(g["diverged"].sum()),
+            **({"ill_conditioned": int(g["ill_conditioned"].sum())} if cond else {}),
         })
     return out
