@@ -34,11 +34,13 @@ def main(argv=None):
     from ehss_jax.experiments.variations import plant_samples, shared_columns
 
     spec = load_spec(ROOT / "sweeps" / "monte_carlo.toml")
-    if n_plants % spec.block or spec.n_plants % n_plants:
-        raise SystemExit(f"N must be a multiple of {spec.block} dividing {spec.n_plants}")
+    if n_plants % 2 or spec.n_plants % n_plants:
+        raise SystemExit(f"N must be even and divide {spec.n_plants}")
     import dataclasses
 
-    spec = dataclasses.replace(spec, chunk_size=n_plants)  # a row's value does not depend on its chunk
+    # one chunk per scenario's first N plants, two blocks so that both of 2 devices work (the
+    # rows then round unlike the dataset's blocks of 2560, which does not matter for n against 8n)
+    spec = dataclasses.replace(spec, chunk_size=n_plants, block=n_plants // 2)
     rec = accuracy.choose_substeps(spec)
     n = rec["substeps"]
     spec = accuracy.resolved(spec, n)
@@ -61,7 +63,8 @@ def main(argv=None):
     a, b = frames[n], frames[accuracy.REF_FACTOR * n]
     lines = [f"\n## Bench-sensor rows at the auto count against 8x ({datetime.date.today().isoformat()}, "
              f"`python benchmarks/bench_rows.py {n_plants}`)\n",
-             f"sweeps/monte_carlo.toml, first {n_plants} plants x 5 scenarios, float32, bench sensors: {n} substeps "
+             f"sweeps/monte_carlo.toml, first {n_plants} plants x 5 scenarios, float32, bench sensors, blocks of "
+             f"{n_plants // 2}: {n} substeps "
              f"(the check's choice, certified={rec['certified']}) against {accuracy.REF_FACTOR * n}.", "",
              "| controller | rows | both finite | median rel. RMSE difference | p99 | within max(1 um, 1 %) | "
              "diverged in one only |", "|---|---|---|---|---|---|---|"]

@@ -29,6 +29,18 @@ What the check assumes, and how it guards against being fooled:
   near the edge of chaos the two references agree at one count and not at the next. A 10 nm nudge of the initial position is not enough of a test: it decays in
   a sticking phase, while the integration error persists (tried: it let through probes
   whose references then differed by millimetres).
+
+  Known limitation: the test cannot tell an ill-conditioned probe from a probe whose 8n
+  reference is itself inaccurate by more than a quarter of the tolerance, which happens
+  at small n on the stiff corners of a wide box, where the scheme converges at first
+  order (pressure clipping, valve and stick-slip events). Such a corner is then left out
+  as ill-conditioned at n = 1 and stays out. On sweeps/monte_carlo.toml this is how 3
+  substeps pass; the resume check, which starts at the dataset's 3, keeps the corners in
+  and reports 36 um for BSC. Comparing the reference spread with the candidate's own
+  deviation instead (a ratio test) was tried and let chaotic probes in whenever their
+  spread happened to be small against a millimetre deviation. A sound test needs the
+  convergence pattern over several counts (a well-conditioned probe's deviation falls as
+  n^-p, a chaotic one's does not).
 * **Divergence.** A probe that diverges at 8n is an unstable plant (reported, left
   out); one that diverges at n only fails the candidate.
 
@@ -52,7 +64,7 @@ from .variations import column_names, plant_samples, rows, setup_from_columns
 
 CANDIDATES = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64)
 REF_FACTOR = 8
-PROBE_BLOCK = 32
+PROBE_BLOCK = 32  # at most; fewer probes get the smallest power of two that holds them per device
 N_RANDOM_CORNERS = 16
 N_DESIGN_ROWS = 16
 N_WORST = 8
@@ -171,7 +183,9 @@ def worst_rows(out_dir, spec, k: int = N_WORST) -> dict | None:
 def _run(spec, ctrl, cols, n_sub, devices):
     dtype = np.float64 if spec.precision == "float64" else np.float32
     n = len(cols["variation_id"])
-    pad = (-n) % PROBE_BLOCK
+    per_device = -(-n // len(devices or jax.local_devices()))
+    block = min(PROBE_BLOCK, 1 << max(0, per_device - 1).bit_length())  # 5 table rows: 8, not 32
+    pad = (-n) % block
 
     def padded(a):
         a = np.asarray(a)
@@ -182,7 +196,7 @@ def _run(spec, ctrl, cols, n_sub, devices):
     batch = (setup.gains(ctrl), setup.params, setup.scenario, setup.model)
     cfg = resolved(spec, n_sub).config()._replace(record_every=1)
     res = run_blocks(ctrl, cfg, batch, padded(cols["sample_id"]).astype(np.int32),
-                     padded(cols["scenario_index"]).astype(np.int32), spec.seed, PROBE_BLOCK, devices)
+                     padded(cols["scenario_index"]).astype(np.int32), spec.seed, block, devices)
     y = np.asarray(res.trajectory[:n, :, _Y], dtype=np.float64)
     return y, np.asarray(res.metrics.diverged[:n])
 
