@@ -191,7 +191,8 @@ def _run(spec, ctrl, cols, n_sub, devices):
         a = np.asarray(a)
         return np.concatenate([a, np.repeat(a[-1:], pad, axis=0)]) if pad else a
 
-    params = {k: padded(v).astype(dtype) for k, v in cols.items() if k in column_names(spec)}
+    names = set(column_names(spec))  # once, not once per column
+    params = {k: padded(v).astype(dtype) for k, v in cols.items() if k in names}
     setup = setup_from_columns(params, ctrl)
     batch = (setup.gains(ctrl), setup.params, setup.scenario, setup.model)
     cfg = resolved(spec, n_sub).config()._replace(record_every=1)
