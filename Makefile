@@ -48,7 +48,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench.py
 
 bench-tune: $(STAMP)
-	$(BIN)/python benchmarks/tune_compare.py sweeps/tune_pid.toml
+	$(BIN)/python benchmarks/tune_compare.py
 
 table: $(STAMP)
 	$(BIN)/ehss table --out results/table2.parquet

@@ -15,7 +15,7 @@ import time
 from .model.controllers import NAMES
 from .model.params import SENSOR_PRESETS, ParamError
 from .model.scenarios import SCENARIOS
-from .experiments.schema import CLI, SPEC, SpecError, check_flag
+from .experiments.schema import CLI, METHODS, SPEC, SpecError, check_flag
 
 EXIT_USAGE = 2
 DEFAULT_SPEC = "sweeps/monte_carlo.toml"
@@ -84,8 +84,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-processes", type=int, default=1, help="processes in a multi-host run (default 1)")
     p.add_argument("--process-id", type=int, default=0, help="this process's index in [0, num-processes)")
 
-    p = sub.add_parser("tune", help="tune one controller's gains by gradient descent through the closed loop")
+    p = sub.add_parser("tune", help="tune one controller's gains robustly over a batch of plants")
     p.add_argument("spec", metavar="SPEC.toml", help="tune specification (a sweep spec with a [tune] table)")
+    p.add_argument("--method", choices=METHODS,
+                   help="gradient (windowed sensitivities, line search on the true loss), adam, nelder-mead, "
+                        "cmaes or random; overrides tune.method (default gradient)")
+    p.add_argument("--budget-s", type=float, metavar="S", help="wall-time budget after compilation [s]; "
+                   "overrides tune.budget_s")
+    p.add_argument("--max-evals", type=float, metavar="N", help="budget in training-batch evaluations (a gradient "
+                   "counts its forward passes); overrides tune.max_evals")
     p.add_argument("--out", metavar="DIR", help="output directory (default results/tune/<name>/)")
     p.add_argument("--quiet", action="store_true", help="only the final summary")
 
@@ -334,9 +341,14 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_tune(args) -> int:
-    from .experiments.tune import load_tune, run_tune
+    from .experiments.tune import load_tune, run_tune, tune_overrides
 
     spec, cfg = load_tune(args.spec)
+    for name in ("budget_s", "max_evals"):
+        v = getattr(args, name)
+        if v is not None and not v > 0:
+            raise UsageError(f"--{name.replace('_', '-')} = {v:g}: must be > 0")
+    cfg = tune_overrides(cfg, method=args.method, budget_s=args.budget_s, max_evals=args.max_evals)
     if spec.precision == "float64":
         from ._platform import enable_x64
 
@@ -344,10 +356,10 @@ def cmd_tune(args) -> int:
     say = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr))
     info = run_tune(spec, cfg, args.out, log=say, quiet=args.quiet)
     mem = info["peak_bytes_step"]
-    print(f"{info['controller']}: loss {info['loss_before']:.4g} -> {info['loss_after']:.4g} (training), "
-          f"validation {info['validation_before']:.4g} -> {info['validation_after']:.4g} "
-          f"(best at step {info['best_step']} of {info['steps_run']}); {info['variations_spent']} variations, "
-          f"{info['wall_s']:.1f} s + {info['compile_s']:.1f} s compile"
+    print(f"{info['controller']} by {info['method']}: loss {info['loss_before']:.4g} -> {info['loss_after']:.4g} "
+          f"(training), validation {info['validation_before']:.4g} -> {info['validation_after']:.4g} "
+          f"({info['stopped']}); {info['evaluations']:g} evaluations, {info['closed_loops_spent']:.0f} closed "
+          f"loops, {info['wall_s']:.1f} s + {info['compile_s']:.1f} s compile"
           + (f", step program {mem / 2**20:.2f} MiB (XLA memory analysis)" if mem else ""))
     print("tuned gains: " + ", ".join(f"{k} = {v:.5g}" for k, v in info["gains_after"].items()))
     print(f"wrote {info['out_dir']}/gains.json, history.parquet, summary.json")

@@ -68,7 +68,7 @@ def dtype_of(config: SimConfig):
 
 
 def simulate(controller: str, gains, params: Params, scenario: Scenario, key, config: SimConfig = SimConfig(),
-             model: Model | None = None, substeps=None) -> Result:
+             model: Model | None = None, substeps=None, window=None) -> Result:
     """Run one closed-loop experiment.
 
     Args:
@@ -83,6 +83,13 @@ def simulate(controller: str, gains, params: Params, scenario: Scenario, key, co
             ``config.substeps``: one compiled program then runs any count (the batched
             evaluator's way; the accuracy check compares counts with it). Its substep loop
             is not reverse-differentiable; forward mode works.
+        window: optionally, truncate the loop's sensitivities to windows of this many
+            samples (a runtime int; None: the whole horizon). At the start of each window
+            the plant, controller and sensor states are ``lax.stop_gradient``-ed, so a
+            derivative of the metrics sums, window by window, the gains' effect on the error
+            from that window's forward start state. Values are unchanged. A loop near
+            instability amplifies a tangent like exp(growth * t); the window bounds t, which
+            keeps its gradient finite and informative (``ehss_jax.experiments.tune``).
 
     Returns:
         :class:`Result` with :class:`metrics.Metrics` and the optional trajectory.
@@ -168,6 +175,18 @@ def simulate(controller: str, gains, params: Params, scenario: Scenario, key, co
         inner, rec = body(inner, k)
         return (inner, k + 1), rec
 
+    if window is not None:
+        W = jnp.maximum(jnp.asarray(window, jnp.int32), 1)
+        inner_step = step
+
+        def step(carry, _):  # noqa: F811  (wraps the step above)
+            (x, cs, aux, acc, noise32), k = carry
+            # the accumulated metrics keep their tangents; the states restart theirs
+            cut = ((k % W) == 0) & (k > 0)  # a window >= the horizon cuts nothing
+            frozen = jax.lax.stop_gradient((x, cs, aux))
+            x, cs, aux = jax.tree_util.tree_map(lambda a, b: jnp.where(cut, a, b), frozen, (x, cs, aux))
+            return inner_step(((x, cs, aux, acc, noise32), k), None)
+
     R = config.record_every
     if R:
         if n_steps % R:
@@ -236,7 +255,7 @@ def row_key(seed, sample_id, scenario_index):
     return jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), sample_id), scenario_index)
 
 
-def batched(controller: str, config: SimConfig, batch, keys, substeps=None) -> Result:
+def batched(controller: str, config: SimConfig, batch, keys, substeps=None, window=None) -> Result:
     """:func:`simulate` vmapped over rows: the one vmap of the package.
 
     Args:
@@ -245,17 +264,19 @@ def batched(controller: str, config: SimConfig, batch, keys, substeps=None) -> R
             scalar rather than a column in every loop fusion).
         keys: one key per row.
         substeps: optional runtime substep count shared by every row (see :func:`simulate`).
+        window: optional runtime sensitivity window shared by every row (see :func:`simulate`).
     """
     axes = jax.tree_util.tree_map(lambda x: 0 if jnp.ndim(x) else None, batch)
 
     def one(b, key):
         gains, params, scenario, model = b
-        return simulate(controller, gains, params, scenario, key, config, model, substeps)
+        return simulate(controller, gains, params, scenario, key, config, model, substeps, window)
 
     return jax.vmap(one, in_axes=(axes, 0))(batch, keys)
 
 
-def evaluate(controller: str, config: SimConfig, batch, sample_ids, scenario_ids, seed, substeps=None) -> Result:
+def evaluate(controller: str, config: SimConfig, batch, sample_ids, scenario_ids, seed, substeps=None,
+             window=None) -> Result:
     """Rows to results: the batched evaluator that sweep, table, tune and gain search share.
 
     Pure and traceable (tune differentiates through it, with ``substeps`` None so that the
@@ -263,7 +284,7 @@ def evaluate(controller: str, config: SimConfig, batch, sample_ids, scenario_ids
     ``(seed, sample_id, scenario_index)``.
     """
     keys = jax.vmap(lambda s, c: row_key(seed, s, c))(sample_ids, scenario_ids)
-    return batched(controller, config, batch, keys, substeps)
+    return batched(controller, config, batch, keys, substeps, window)
 
 
 @functools.partial(jax.jit, static_argnames=("controller", "config"))

@@ -78,7 +78,7 @@ def report(tmp_path_factory):
     for kind, body in (("grid", GRID), ("mc", MC)):
         run_sweep(parse_spec(SWEEP.format(kind=kind, body=body)), d / kind, quiet=True, devices=ONE)
     tune_spec = parse_spec(SWEEP.format(kind="tune", body=MC).replace('["pid", "bsc", "wfc"]', '["pid"]')
-                           + '[tune]\ngains = ["kp", "ki"]\nsteps = 2\neval_every = 1\nvalidation_n = 2\n')
+                           + '[tune]\ngains = ["kp", "ki"]\nmax_evals = 6\nvalidation_n = 2\n')
     run_tune(tune_spec, tune_config(tune_spec), d / "tune", log=lambda s: None)
     # Table 2's kind of dataset (nominal rows, trajectories recorded), short
     t2 = table_spec(paper()._replace(scenario=Scenario(settle=0.2)), SimConfig(duration=0.6, precision="float32",

@@ -2,6 +2,7 @@
 and the tuned-gains file going back into `ehss table`."""
 
 import json
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -20,8 +21,7 @@ def tune_text(ctrl, tune_extra="", head_extra="", gains=None, sensors="clean", d
               scenarios='["s30_050", "s30_050_load"]'):
     g = json.dumps(gains or GAINS[ctrl])
     given = {line.split("=")[0].strip() for line in tune_extra.splitlines() if "=" in line}
-    defaults = "\n".join(f"{k} = {v}" for k, v in (("steps", 6), ("eval_every", 2), ("validation_n", 2))
-                         if k not in given)
+    defaults = "\n".join(f"{k} = {v}" for k, v in (("max_evals", 12), ("validation_n", 2)) if k not in given)
     return f"""
 name = "t_{ctrl}"
 seed = 3
@@ -71,46 +71,100 @@ def test_gradient_matches_central_differences(ctrl):
 
 
 def test_tuning_lowers_the_loss_and_is_reproducible(tmp_path):
-    text = tune_text("pid", tune_extra='learning_rate = 0.3\nschedule = "constant"\nsteps = 12\n'
-                                        "[tune.init]\nkp = 60.0\nki = 20.0\nkd = 0.05",
+    text = tune_text("pid", tune_extra="max_evals = 40\n[tune.init]\nkp = 60.0\nki = 20.0\nkd = 0.05",
                      sensors="bench", precision="float32")
     spec, cfg = spec_and_cfg(text)
     a = run_tune(spec, cfg, tmp_path / "a", log=lambda s: None)
+    assert a["method"] == "gradient" and a["gradients"] >= 2
     assert a["loss_after"] < 0.5 * a["loss_before"]
     assert a["validation_after"] < 0.5 * a["validation_before"]
     assert a["gains_after"]["kp"] > 60.0  # a weak P-loop needs more gain
+    assert a["evaluations"] <= 40  # the budget holds, a gradient counted at its nominal price
     hist = pd.read_parquet(tmp_path / "a" / "history.parquet")
     assert len(hist) == a["steps_run"] + 1 and np.isfinite(hist["train_loss"]).all()
-    assert hist["val_loss"].notna().sum() >= 6
+    assert hist["best_train_loss"].is_monotonic_decreasing
+    assert hist["train_loss"].min() == pytest.approx(a["loss_after"], rel=1e-6)
+    assert hist["val_loss"].notna().sum() >= 3
     b = run_tune(spec, cfg, tmp_path / "b", log=lambda s: None)
-    assert a["gains_after"] == b["gains_after"]  # same seed, same gains, bit for bit
+    assert a["gains_after"] == b["gains_after"]  # same seed, same budget in evaluations: bit for bit
 
 
-def test_unstable_start_gives_no_nan(tmp_path):
-    """Huge PID gains (a violently oscillating, saturating loop) and a scenario that drives the
-    piston out of its stroke (a diverged run in every batch): penalised, never NaN, in both modes."""
-    text = tune_text("pid", tune_extra="steps = 4\n[tune.init]\nkp = 1e6\nki = 1e8\nkd = 1e3\n"
+@pytest.mark.parametrize("method", ["adam", "nelder-mead", "cmaes", "random"])
+def test_every_method_runs_the_same_problem(tmp_path, method):
+    """Each method: the same outputs, its budget kept, never worse than the start on training."""
+    spec, cfg = spec_and_cfg(tune_text("bsc", tune_extra=f'method = "{method}"\nmax_evals = 15\nsteps = 3'))
+    info = run_tune(spec, cfg, tmp_path / method, log=lambda s: None)
+    assert info["method"] == method and info["evaluations"] <= 15
+    assert info["loss_after"] <= info["loss_before"]
+    assert np.isfinite(info["validation_after"])
+    hist = pd.read_parquet(tmp_path / method / "history.parquet")
+    assert {"wall_s", "evaluations", "closed_loops", "train_loss", "val_loss", "gain.k1"} <= set(hist.columns)
+    assert (hist["kind"] == "gradient").any() == (method == "adam")
+    assert json.loads((tmp_path / method / "summary.json").read_text())["validation_after"] == info["validation_after"]
+
+
+def test_chattering_start_is_brought_back_on_every_plant(tmp_path):
+    """Gains 20x too high: on every plant of the batch the valve chatters between its limits
+    (saturated over 85 % of the time). Within 150 evaluations, method gradient cuts every
+    run's RMSE by at least 40 % and lowers every run's saturation, with no divergence and never a NaN.
+    (It does not reach a well-damped loop from there in that budget: issue 12 records it.)"""
+    text = tune_text("pid", tune_extra="max_evals = 150\ncorners = true\nvalidation_n = 4\n[tune.init]\n"
+                                       "kp = 3e4\nki = 3e6\nkd = 30.0\n"
                                        "[tune.bounds]\nkp = [1.0, 1e7]\nki = [1.0, 1e9]\nkd = [1e-3, 1e4]",
-                     scenarios='["s30_050", { id = "far", amp = 1.0, freq = 0.5 }]')
+                     head_extra="[sampling]\nn = 4\n[params.plant]\n"
+                                "m = { dist = \"loguniform\", low = 30.0, high = 120.0 }", duration=1.0)
     spec, cfg = spec_and_cfg(text)
+    batch = make_batch(spec, spec.seed, spec.n_samples)
+    from ehss_jax.simulate import evaluate
+
+    def per_run(gains):
+        setup, sids, cids, seed = batch
+        g = setup.gains("pid")._replace(**gains)
+        m = evaluate("pid", spec.config(), (g, setup.params, setup.scenario, setup.model), sids, cids, seed).metrics
+        return np.asarray(m.diverged), np.asarray(m.rmse_mm), np.asarray(m.sat_frac)
+
+    _, r0, s0 = per_run({k: cfg.init[k] for k in cfg.gains})
+    assert np.all(s0 > 0.85)  # a known chattering start
     info = run_tune(spec, cfg, tmp_path / "u", log=lambda s: None)
     hist = pd.read_parquet(tmp_path / "u" / "history.parquet")
-    assert (hist["n_diverged"] > 0).all()
-    assert info["loss_before"] > 50.0  # the penalty of the diverged run dominates
-    assert np.isfinite(hist["train_loss"]).all() and np.isfinite(hist["grad_norm"].iloc[1:]).all()
-    assert all(np.isfinite(v) for v in info["gains_after"].values())
-    # forward mode is the tuner's own step: its gradient had no non-finite entry to drop
-    assert (hist["grad_nonfinite"].iloc[1:] == 0).all()
-    # and reverse mode through the checkpointed scan, taken here directly
-    spec2, cfg2 = spec_and_cfg(text.replace('loss = "rmse"', 'loss = "rmse"\nmode = "reverse"'))
-    batch = make_batch(spec2, spec2.seed, spec2.n_samples)
-    f_loss = make_loss(spec2, cfg2, spec2.config()._replace(checkpoint_every=cfg2.checkpoint_every))
-    phi = jnp.log(jnp.array([cfg2.init[n] for n in cfg2.gains]))
-    assert np.all(np.isfinite(np.asarray(jax.grad(lambda p: f_loss(p, batch)[0])(phi))))
+    assert np.isfinite(hist["train_loss"]).all() and all(np.isfinite(v) for v in info["gains_after"].values())
+    assert np.isfinite(hist.loc[hist["kind"] == "gradient", "grad_norm"]).all()
+    d1, r1, s1 = per_run(info["gains_after"])
+    assert not np.any(d1)
+    assert np.all(r1 < 0.6 * r0) and np.all(s1 < s0)
+    assert info["validation_after"] < 0.5 * info["validation_before"]
+
+
+def test_windowed_sensitivities():
+    """A sensitivity window leaves the loss unchanged; a window as long as the horizon is the
+    full gradient; from an oscillating start the windowed gradient is finite, orders smaller than
+    the full one, and a short step against it lowers the true (full-horizon) loss."""
+    text = tune_text("pid", tune_extra="[tune.init]\nkp = 1375.0\nki = 97000.0\nkd = 3.4",
+                     head_extra="[sampling]\nn = 4\n[params.plant]\n"
+                                "m = { dist = \"loguniform\", low = 30.0, high = 120.0 }\n"
+                                "[params.friction]\nsigma0 = { dist = \"loguniform\", low = 1e4, high = 1e6 }",
+                     sensors="bench", duration=2.0)
+    spec, cfg = spec_and_cfg(text)
+    batch = make_batch(spec, spec.seed, spec.n_samples)
+    f_loss = make_loss(spec, cfg, spec.config())
+    phi = jnp.log(jnp.array([cfg.init[n] for n in cfg.gains]))
+    n = spec.n_steps
+    value = jax.jit(lambda p, w: f_loss(p, batch, w)[0])
+    grad = jax.jit(jax.jacfwd(lambda p, w: f_loss(p, batch, w)[0]))
+    full = float(value(phi, None))
+    assert float(value(phi, jnp.int32(50))) == full
+    # (two compiled programs: equal to rounding)
+    np.testing.assert_allclose(np.asarray(grad(phi, jnp.int32(n))), np.asarray(grad(phi, None)), rtol=1e-10)
+    g_full = np.asarray(grad(phi, None))
+    g_win = np.asarray(grad(phi, jnp.int32(100)))
+    assert np.all(np.isfinite(g_win)) and np.linalg.norm(g_win) > 0
+    assert np.linalg.norm(g_win) < 1e-2 * np.linalg.norm(g_full)  # the full one grows with the horizon
+    d = -g_win / np.linalg.norm(g_win)
+    assert float(value(phi + 0.2 * d, None)) < full
 
 
 def test_tuned_gains_file_round_trips_into_table(tmp_path, capsys):
-    spec, cfg = spec_and_cfg(tune_text("bsc", tune_extra="steps = 2"))
+    spec, cfg = spec_and_cfg(tune_text("bsc", tune_extra="max_evals = 8"))
     info = run_tune(spec, cfg, tmp_path / "t", log=lambda s: None)
     gains_file = tmp_path / "t" / "gains.json"
     data = json.loads(gains_file.read_text())
@@ -140,6 +194,8 @@ def test_tuned_gains_file_round_trips_into_table(tmp_path, capsys):
     ("[tune.bounds]\nkp = [10.0, 1.0]", "need 0 < low < high"),
     ("[tune.init]\nkd = 0.0", "tune.init.kd"),
     ("stepz = 3", "did you mean 'steps'"),
+    ('method = "bfgs"', "allowed: gradient, adam, nelder-mead, cmaes, random"),
+    ("budget_s = -5.0", "tune.budget_s = -5.0 is out of range"),
 ])
 def test_bad_tune_spec(extra, message):
     text = tune_text("pid")
@@ -158,3 +214,19 @@ def test_zero_initial_gain_needs_an_init():
     with pytest.raises(SpecError) as exc:
         spec_and_cfg(tune_text("wfc", gains=["k1", "G1"]).replace("[tune]", "[gains.wfc]\nG1 = 0.0\n[tune]"))
     assert "positive initial value" in str(exc.value)
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["--method", "bfgs"], "invalid choice: 'bfgs'"),
+    (["--budget-s", "0"], "--budget-s = 0: must be > 0"),
+    (["--max-evals", "-3"], "--max-evals = -3: must be > 0"),
+])
+def test_tune_cli_rejects_bad_options(tmp_path, capsys, argv, message):
+    path = tmp_path / "t.toml"
+    path.write_text(tune_text("pid"))
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as exc:
+        sys.exit(cli.main(["tune", str(path), "--out", str(out)] + argv))
+    assert exc.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()

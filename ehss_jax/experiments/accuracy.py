@@ -81,6 +81,14 @@ STIFF_END = {
 # little bristle damping.
 LEAST_DAMPED = {**STIFF_END, "plant.tau_v": +1, "friction.sigma1": -1}
 
+# The opposite ends: the softest plant (heavy, compliant oil, slow valve, little viscous and
+# bristle damping), where a loop's hydraulic resonance is lowest and least damped, which is
+# where aggressive gains lose stability first (robust tuning trains on it, tune.corners).
+SOFT_END = {**{p: -e for p, e in STIFF_END.items()}, "plant.B": -1, "plant.tau_v": +1, "friction.sigma1": -1}
+# the soft corner with the friction's stiff end: stick-slip on a sluggish loop
+SOFT_STICKY = {**SOFT_END, "friction.sigma0": +1, "friction.Fc": +1, "friction.Fs": +1, RATIO_FIELD: +1}
+DIRECTED = {"stiff": STIFF_END, "least-damped": LEAST_DAMPED, "soft": SOFT_END, "soft-sticky": SOFT_STICKY}
+
 _Y = TRAJ_FIELDS.index("y")
 
 
@@ -103,6 +111,18 @@ def box(spec) -> dict[str, tuple[float, float]]:
 
 def _corner(bx, ends: dict) -> dict:
     return {p: (hi if ends.get(p, +1) > 0 else lo) for p, (lo, hi) in bx.items()}
+
+
+def directed_corners(spec) -> dict[str, dict]:
+    """{label: {parameter path: value}}: the directed corners of the spec's box (``DIRECTED``),
+    duplicates dropped (a box of few parameters has fewer distinct corners)."""
+    bx = box(spec)
+    out: dict[str, dict] = {}
+    for label, ends in DIRECTED.items():
+        c = _corner(bx, ends)
+        if bx and c not in out.values():
+            out[label] = c
+    return out
 
 
 def probe_rows(spec, worst: dict | None = None) -> dict[str, tuple[dict, list[str]]]:

@@ -131,6 +131,7 @@ LOSSES = ("mse", "rmse", "cvar")
 OPTIMIZERS = ("adam", "sgd")
 SCHEDULES = ("constant", "cosine", "exponential")
 MODES = ("forward", "reverse")
+METHODS = ("gradient", "adam", "nelder-mead", "cmaes", "random")  # optimisers.METHODS
 
 TUNE: dict[str, Key] = {
     "gains": Key(list, doc="the gains to tune"), "init": Key(dict), "bounds": Key(dict),
@@ -139,8 +140,13 @@ TUNE: dict[str, Key] = {
     "diverge_penalty_mm": Key(float, 0.0, lo_open=True), "optimizer": Key(str, choices=OPTIMIZERS),
     "learning_rate": Key(float, 0.0, 10.0, lo_open=True), "schedule": Key(str, choices=SCHEDULES),
     "steps": Key(int, 1, 100000), "clip": Key(float, 0.0, lo_open=True), "validation_n": Key(int, 1, 1 << 20),
-    "eval_every": Key(int, 1, 100000), "patience": Key(int, 1, 100000), "mode": Key(str, choices=MODES),
+    "mode": Key(str, choices=MODES),
     "checkpoint_every": Key(int, 0, 1 << 30),
+    "method": Key(str, choices=METHODS, doc="tuning method"),
+    "budget_s": Key(float, 0.0, 1e6, lo_open=True, doc="wall-time budget after compilation [s]"),
+    "max_evals": Key(float, 1.0, 1e9, doc="training-batch evaluations (a gradient counts its forward passes)"),
+    "corners": Key(bool, doc="train on the box's directed corners too"),
+    "window_s": Key(float, 0.0, 1e4, lo_open=True, doc="shortest sensitivity window of method gradient [s]"),
 }
 
 # CLI-only settings, with the same kind of key

@@ -1,28 +1,33 @@
-"""Gradient tuning of controller gains through the whole closed loop, robustly over a batch of plants.
+"""Tuning of controller gains, robustly over a batch of plants, by gradients through the closed loop
+or by the derivative-free methods it is measured against.
 
 A tune spec is a sweep spec (plants, scenarios, sensors, horizon) for exactly one
 controller plus a ``[tune]`` table: which gains to tune, their bounds, the loss, the
-optimiser and its budget. The procedure:
+method and its budget. The procedure:
 
 1. Training batch: the spec's plant variations x scenarios (``spec.rows``); validation
-   batch: the same design with another seed (different plants and noise).
-2. Parameters: the tuned gains in log space, ``gain = exp(phi)``, projected onto
-   ``[log lo, log hi]`` after every step (positive gains, bounds respected).
+   batch: the same design with another seed (different plants and noise), held out.
+2. Parameters: the tuned gains in log space, ``gain = exp(phi)``, clipped to
+   ``[log lo, log hi]`` (positive gains, bounds respected).
 3. Loss over the batch of per-run RMSE r_i [mm] (a diverged run counts as
    ``diverge_penalty_mm``): ``mse`` mean of r^2, ``rmse`` mean of r, or ``cvar`` the mean
    of the worst (1 - alpha) share (robust design); plus optional penalties
-   ``effort_weight * mean(u_rms^2)`` and ``saturation_weight * mean(relu(u_peak/umax - 1)^2)``.
-4. Gradient: forward mode (``jax.jacfwd``, one tangent per tuned gain; memory flat in the
-   horizon; a diverged run's tangents are discarded by the ``where`` that penalises it)
-   or reverse mode (``jax.grad`` through a ``jax.checkpoint``-ed scan, non-finite entries
-   zeroed). Quantisation passes gradients straight through; |x2| and square roots are
-   smooth or guarded in the model itself.
-5. optax: global-norm clipping, then Adam (or SGD) on a learning-rate schedule.
-6. Validation every ``eval_every`` steps; the best-validation gains are kept; stop after
-   ``patience`` steps without a validation improvement.
+   ``effort_weight * mean(u_rms^2)`` and ``saturation_weight * mean(log1p(relu(u_peak/umax - 1))^2)``.
+4. Gradient (methods gradient and adam): forward mode (``jax.jacfwd``, one tangent per
+   tuned gain; memory flat in the horizon; a diverged run's tangents are discarded by the
+   ``where`` that penalises it) or reverse mode (``jax.grad`` through a
+   ``jax.checkpoint``-ed scan), optionally truncated to a sensitivity window (a runtime
+   argument, so one compiled program serves every window); non-finite entries zeroed.
+   Quantisation passes gradients straight through; |x2| and square roots are smooth or
+   guarded in the model itself.
+5. The method (:mod:`.optimisers`) runs on a budgeted problem: wall time after
+   compilation (``budget_s``) and/or training-batch evaluations (``max_evals``; a gradient
+   counts :func:`nominal_grad_cost` of them). The result is the best training incumbent;
+   the validation batch only measures it, every tenth of the budget and at the end.
 
 References:
-    optax documentation (chain, clip_by_global_norm, adam, schedules).
+    optax documentation (chain, clip_by_global_norm, adam, schedules); scipy.optimize
+    (Nelder-Mead); N. Hansen, the ``cma`` package (CMA-ES).
 """
 
 from __future__ import annotations
@@ -69,10 +74,13 @@ class TuneConfig:
     steps: int = 100
     clip: float = 1.0
     validation_n: int = 16
-    eval_every: int = 5
-    patience: int = 40
     mode: str = "forward"
     checkpoint_every: int = 0
+    method: str = "gradient"
+    budget_s: float | None = None
+    max_evals: float | None = None
+    window_s: float = 0.1
+    corners: bool = False
 
 
 def tune_config(spec: Spec) -> TuneConfig:
@@ -144,6 +152,14 @@ def _divisor_near(n: int, target: float) -> int:
     return min(divs, key=lambda d: abs(d - target))
 
 
+def tune_overrides(cfg: TuneConfig, **changes) -> TuneConfig:
+    """``cfg`` with the given non-None settings replaced, checked as if the spec had set them."""
+    import dataclasses
+
+    given = {k: check(f"tune.{k}", v, schema.TUNE[k]) for k, v in changes.items() if v is not None}
+    return dataclasses.replace(cfg, **given)
+
+
 def load_tune(path, overrides: dict | None = None) -> tuple[Spec, TuneConfig]:
     from .spec import load_spec
 
@@ -156,12 +172,38 @@ def load_tune(path, overrides: dict | None = None) -> tuple[Spec, TuneConfig]:
 ID_KEYS = ("variation_id", "sample_id", "scenario_index", "controller", "scenario", "map")
 
 
-def make_batch(spec: Spec, seed: int, n_samples: int):
-    """(setup pytree batched over rows, sample ids, scenario ids) for every plant x scenario."""
+def make_batch(spec: Spec, seed: int, n_samples: int, corners: bool = False):
+    """(setup pytree batched over rows, sample ids, scenario ids, seed) for every plant x scenario.
+
+    With ``corners``, the directed corners of the spec's box (:func:`accuracy.directed_corners`:
+    stiff, least damped, soft, soft and sticky) join the sampled plants on every scenario,
+    with sample ids after the sampled ones (their own noise). A sample of a few dozen plants
+    rarely reaches the box's softest corner, where aggressive gains lose stability first;
+    a design tuned without it can look best on its training plants and fail on held-out
+    ones (benchmarks/RESULTS.md, issue 12).
+    """
     import dataclasses
 
     s = dataclasses.replace(spec, seed=seed, n_samples=n_samples if spec.dists else 1)
     cols = rows(s, 0, s.rows_per_controller)
+    if corners:
+        from .accuracy import directed_corners
+        from .schema import RATIO_FIELD
+
+        over = list(directed_corners(s).values())
+        n_scen, n_plants = len(s.scenarios), s.n_plants
+        parts = [cols]
+        for j, c in enumerate(over):
+            for si in range(n_scen):
+                r = si * n_plants  # a template row of scenario si
+                one = {k: v[r:r + 1].copy() for k, v in cols.items()}
+                for p, v in c.items():
+                    one[p] = np.array([v])
+                if RATIO_FIELD in one:
+                    one["friction.Fs"] = one["friction.Fc"] * one[RATIO_FIELD]
+                one["sample_id"] = np.array([s.n_samples * s.n_grid + j])
+                parts.append(one)
+        cols = {k: np.concatenate([p[k] for p in parts]) for k in cols}
     dtype = np.float64 if spec.precision == "float64" else np.float32
     used = {k: v.astype(dtype) for k, v in cols.items() if k not in ID_KEYS}
     setup = setup_from_columns(used, spec.controllers[0])
@@ -177,25 +219,45 @@ def _aggregate(r, cfg: TuneConfig):
     return jnp.mean(jax.lax.top_k(r, k)[0])
 
 
-def make_loss(spec: Spec, cfg: TuneConfig, config: SimConfig):
-    """loss(phi, batch) -> (loss, aux): phi are the log tuned gains, batch from :func:`make_batch`."""
+def make_runs(spec: Spec, cfg: TuneConfig, config: SimConfig):
+    """runs(phi, batch, window=None) -> (per-run terms (3, rows), aux): the loss's per-run pieces.
+
+    Rows of the terms: r, the RMSE [mm] (``diverge_penalty_mm`` for a diverged run); the
+    valve overdrive log1p(relu(u_peak/umax - 1)); u_rms [V] (both 0 for a diverged run).
+    The overdrive grows with the log of the command, so that thousands of volts (a loop far
+    off) cannot swamp the loss, yet keeps a slope: in log-gain space its derivative is
+    about 1 per decade of command, the signal that brings a saturating, chattering loop
+    back (an overdrive capped at a constant, tried before, has none there). ``aux["loss"]`` is the loss they make (module docstring, item 3).
+    """
     ctrl = cfg.controller
 
-    def loss(phi, batch):
+    def runs(phi, batch, window=None):
         setup, sids, cids, seed = batch
         gains = setup.gains(ctrl)._replace(**{n: jnp.exp(phi[i]) for i, n in enumerate(cfg.gains)})
-        m = evaluate(ctrl, config, (gains, setup.params, setup.scenario, setup.model), sids, cids, seed).metrics
+        m = evaluate(ctrl, config, (gains, setup.params, setup.scenario, setup.model), sids, cids, seed,
+                     window=window).metrics
         div = m.diverged
         r = jnp.where(div, cfg.diverge_penalty_mm, m.rmse_mm)
-        base = _aggregate(r, cfg)
         umax = setup.params.plant.umax
-        effort = jnp.mean(jnp.where(div, 0.0, m.u_rms) ** 2)
-        # capped, so that a command of thousands of volts (a loop far off) cannot swamp the loss
-        over = jnp.mean(jnp.where(div, 0.0, jnp.minimum(jax.nn.relu(m.u_peak / umax - 1.0), 10.0)) ** 2)
-        total = base + cfg.effort_weight * effort + cfg.saturation_weight * over
+        over = jnp.where(div, 0.0, jnp.log1p(jax.nn.relu(m.u_peak / umax - 1.0)))
+        u = jnp.where(div, 0.0, m.u_rms)
+        base = _aggregate(r, cfg)
+        total = base + cfg.effort_weight * jnp.mean(u * u) + cfg.saturation_weight * jnp.mean(over * over)
         aux = {"loss": total, "objective": base, "n_diverged": jnp.sum(div),
                "median_rmse_mm": jnp.nanmedian(jnp.where(div, jnp.nan, m.rmse_mm))}
-        return total, aux
+        return jnp.stack([r, over, u]), aux
+
+    return runs
+
+
+def make_loss(spec: Spec, cfg: TuneConfig, config: SimConfig):
+    """loss(phi, batch, window=None) -> (loss, aux): phi are the log tuned gains, batch from
+    :func:`make_batch`, window an optional sensitivity window in samples (``simulate``)."""
+    runs = make_runs(spec, cfg, config)
+
+    def loss(phi, batch, window=None):
+        _, aux = runs(phi, batch, window)
+        return aux["loss"], aux
 
     return loss
 
@@ -244,9 +306,40 @@ def _memory(compiled) -> int | None:
         return None
 
 
+def _grad_fn(spec: Spec, cfg: TuneConfig, config: SimConfig):
+    """(phi, batch, window) -> (loss, gradient), forward or reverse mode."""
+    loss = make_loss(spec, cfg, config)
+    if cfg.mode == "forward":
+        def fg(phi, batch, window):
+            g, aux = jax.jacfwd(loss, has_aux=True)(phi, batch, window)
+            return aux["loss"], g
+        return fg
+
+    def fg(phi, batch, window):
+        (v, _), g = jax.value_and_grad(loss, has_aux=True)(phi, batch, window)
+        return v, g
+    return fg
+
+
+def nominal_grad_cost(cfg: TuneConfig) -> float:
+    """Forward-pass equivalents charged per gradient: 1 + one per tangent in forward mode;
+    in reverse mode the checkpointed forward, its recomputation and the adjoint sweep (about
+    two forward passes) make 4. ``run_tune`` also measures the ratio and reports both."""
+    return 1.0 + len(cfg.gains) if cfg.mode == "forward" else 4.0
+
+
 def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print, quiet: bool = False) -> dict:
-    """Tune, validate, keep the best; write gains.json, history.parquet and summary.json to ``out_dir``."""
+    """Tune with ``cfg.method``, keep the best training incumbent, validate it on held-out plants;
+    write gains.json, history.parquet and summary.json to ``out_dir``.
+
+    Every method runs on the same :class:`optimisers.Problem`: the same training batch, loss,
+    bounds and budget (``budget_s`` of wall time after compilation and/or ``max_evals``
+    training-batch evaluations). The incumbent is validated every tenth of the budget, and
+    the returned gains are the best on the training batch (validation only measures them).
+    """
     import pandas as pd
+
+    from . import optimisers
 
     out_dir = Path(out_dir) if out_dir else Path("results") / "tune" / spec.name
     check = None
@@ -255,87 +348,125 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
 
         check = accuracy.choose_substeps(spec, log=None if quiet else log)
         spec = accuracy.resolved(spec, check["substeps"])
+    gradient_based = cfg.method in ("gradient", "adam")
     config = spec.config()._replace(checkpoint_every=cfg.checkpoint_every if cfg.mode == "reverse" else 0)
     dtype = np.float64 if spec.precision == "float64" else np.float32
-    train = make_batch(spec, spec.seed, spec.n_samples)
+    train = make_batch(spec, spec.seed, spec.n_samples, corners=cfg.corners)
     val = make_batch(spec, spec.seed + 1_000_003, cfg.validation_n)
     n_train, n_val = len(train[1]), len(val[1])
-    loss = make_loss(spec, cfg, config)
-    opt, lr = make_optimizer(cfg)
-    step = make_step(loss, cfg, opt)
-    phi = jnp.log(jnp.array([cfg.init[n] for n in cfg.gains], dtype=dtype))
-    opt_state = opt.init(phi)
+    f_loss = make_loss(spec, cfg, spec.config())
+    phi0 = np.log([cfg.init[n] for n in cfg.gains])
 
     t0 = time.perf_counter()
-    step_c = jax.jit(step).lower(phi, opt_state, train).compile()
-    fwd_c = jax.jit(loss).lower(phi, val).compile()
-    fwd_train_c = jax.jit(loss).lower(phi, train).compile()
+    fwd_train_c = jax.jit(f_loss).lower(jnp.asarray(phi0, dtype), train).compile()
+    fwd_val_c = jax.jit(f_loss).lower(jnp.asarray(phi0, dtype), val).compile()
+    grad_c, grad_cost_measured = None, None
+    n_steps = spec.n_steps
+    if gradient_based:
+        grad_c = jax.jit(_grad_fn(spec, cfg, config)).lower(jnp.asarray(phi0, dtype), train,
+                                                             jnp.int32(n_steps)).compile()
     compile_s = time.perf_counter() - t0
-    mem = {"step_bytes": _memory(step_c), "forward_bytes": _memory(fwd_train_c)}
+    mem = {"step_bytes": _memory(grad_c) if grad_c is not None else None, "forward_bytes": _memory(fwd_train_c)}
 
-    def evaluate(p, which):
-        return {k: float(v) for k, v in (fwd_c if which == "val" else fwd_train_c)(p, val if which == "val"
-                                                                                   else train)[1].items()}
+    def f_train(phi):
+        return float(fwd_train_c(jnp.asarray(phi, dtype), train)[0])
 
-    start_train = evaluate(phi, "train")
-    start_val = evaluate(phi, "val")
-    best = {"val": start_val["loss"], "phi": np.asarray(phi), "step": 0}
-    history = [{"step": 0, "train_loss": start_train["loss"], "val_loss": start_val["loss"],
-                "grad_norm": math.nan, "grad_nonfinite": 0, "n_diverged": start_train["n_diverged"], "variations": n_train + n_val,
-                "wall_s": 0.0, **{f"gain.{n}": cfg.init[n] for n in cfg.gains}}]
-    spent = n_train + n_val
-    t_run = time.perf_counter()
-    since_best = 0
-    log(f"tune {cfg.controller} ({', '.join(cfg.gains)}): {n_train} training and {n_val} validation runs, "
-        f"{cfg.mode} mode, start loss {start_train['loss']:.4g} (validation {start_val['loss']:.4g})")
-    stopped_early = False
-    for k in range(1, cfg.steps + 1):
-        phi, opt_state, aux = step_c(phi, opt_state, train)
-        aux = {a: float(v) for a, v in aux.items()}
-        spent += n_train
-        row = {"step": k, "train_loss": aux["loss"], "val_loss": math.nan, "grad_norm": aux["grad_norm"],
-               "grad_nonfinite": aux["grad_nonfinite"],
-               "n_diverged": aux["n_diverged"], "variations": spent, "wall_s": time.perf_counter() - t_run,
-               **{f"gain.{n}": float(np.exp(phi[i])) for i, n in enumerate(cfg.gains)}}
-        since_best += 1
-        if k % cfg.eval_every == 0 or k == cfg.steps:
-            v = evaluate(phi, "val")
-            spent += n_val
-            row["val_loss"], row["variations"] = v["loss"], spent
-            if v["loss"] < best["val"] and np.all(np.isfinite(np.asarray(phi))):
-                best = {"val": v["loss"], "phi": np.asarray(phi), "step": k}
-                since_best = 0
-            if not quiet:
-                log(f"  step {k:4d}: train {aux['loss']:.4g}  validation {v['loss']:.4g}  "
-                    f"|grad| {aux['grad_norm']:.3g}  best {best['val']:.4g} @ {best['step']}")
-        history.append(row)
-        if since_best >= cfg.patience:
-            stopped_early = True
-            log(f"  early stop at step {k}: no validation improvement for {cfg.patience} steps")
-            break
-    wall = time.perf_counter() - t_run
-    best_phi = jnp.asarray(best["phi"])
-    end_train = evaluate(best_phi, "train")
-    tuned = {n: float(np.exp(best["phi"][i])) for i, n in enumerate(cfg.gains)}
+    def fg_train(phi, window):
+        v, g = grad_c(jnp.asarray(phi, dtype), train, jnp.int32(n_steps if window is None else window))
+        return float(v), np.asarray(g)
+
+    def f_val(phi):
+        return float(fwd_val_c(jnp.asarray(phi, dtype), val)[0])
+
+    def aux_of(phi, which):
+        c, b = (fwd_val_c, val) if which == "val" else (fwd_train_c, train)
+        return {k: float(v) for k, v in c(jnp.asarray(phi, dtype), b)[1].items()}
+
+    if gradient_based:  # the measured price of a gradient, in forward passes of the training batch
+        t = time.perf_counter(); fwd_train_c(jnp.asarray(phi0, dtype), train)[0].block_until_ready()
+        tf = time.perf_counter() - t
+        t = time.perf_counter(); jax.block_until_ready(grad_c(jnp.asarray(phi0, dtype), train, jnp.int32(n_steps)))
+        grad_cost_measured = (time.perf_counter() - t) / max(tf, 1e-9)
+    start_train, start_val = aux_of(phi0, "train"), aux_of(phi0, "val")
+    validations = []
+
+    def validate(p):
+        phi = p.best_phi
+        if validations and np.array_equal(validations[-1]["phi"], phi):
+            v = validations[-1]["val_loss"]
+        else:
+            v = f_val(phi)
+        validations.append({"wall_s": p.elapsed, "evaluations": p.evals, "val_loss": v, "phi": phi.copy()})
+        p.history[-1]["val_loss"] = v
+        if not quiet:
+            log(f"  {p.elapsed:6.1f} s, {p.evals:7.1f} evaluations: training {p.best_f:.4g}  validation {v:.4g}")
+
+    lo = np.log([cfg.bounds[n][0] for n in cfg.gains])
+    hi = np.log([cfg.bounds[n][1] for n in cfg.gains])
+    budget_s, max_evals = cfg.budget_s, cfg.max_evals
+    if cfg.method == "adam" and budget_s is None and max_evals is None:
+        max_evals = cfg.steps * nominal_grad_cost(cfg) + 1
+    problem = optimisers.Problem(
+        f=f_train, fg=fg_train, lo=lo, hi=hi, phi0=phi0, grad_cost=nominal_grad_cost(cfg), runs=n_train,
+        budget_s=budget_s, max_evals=max_evals, on_checkpoint=validate,
+        checkpoint_every_s=budget_s / 10 if budget_s else None,
+        checkpoint_every_evals=max_evals / 10 if max_evals else None)
+    settings = {"horizon_samples": n_steps, "window0_samples": max(1, round(cfg.window_s * spec.rate)),
+                "steps": cfg.steps, "optax": make_optimizer(cfg)[0]}
+    log(f"tune {cfg.controller} ({', '.join(cfg.gains)}) by {cfg.method}: {n_train} training and {n_val} "
+        f"validation runs, start loss {start_train['loss']:.4g} (validation {start_val['loss']:.4g}); budget "
+        + " / ".join(x for x in (f"{budget_s:g} s" if budget_s else "", f"{max_evals:g} evaluations"
+                                 if max_evals else "") if x))
+    stopped = optimisers.run(cfg.method, problem, spec.seed, settings)
+    wall = problem.elapsed
+    if problem.best_phi is None or not np.isfinite(problem.best_f):
+        problem.best_phi, problem.best_f = phi0, start_train["loss"]
+    best_phi = problem.best_phi
+    if not validations or not np.array_equal(validations[-1]["phi"], best_phi):
+        validations.append({"wall_s": wall, "evaluations": problem.evals, "val_loss": f_val(best_phi),
+                            "phi": best_phi.copy()})
+        if problem.history:
+            problem.history[-1]["val_loss"] = validations[-1]["val_loss"]
+    end_train = aux_of(best_phi, "train")
+    end_val = validations[-1]["val_loss"]
+    tuned = {n: float(np.exp(best_phi[i])) for i, n in enumerate(cfg.gains)}
     gains = spec.gains[cfg.controller]._replace(**tuned)
+    history = [{"step": 0, "kind": "start", "wall_s": 0.0, "evaluations": 0.0, "closed_loops": 0.0,
+                "train_loss": start_train["loss"], "best_train_loss": start_train["loss"],
+                "val_loss": start_val["loss"], "window": -1, "grad_norm": math.nan,
+                "n_diverged": start_train["n_diverged"], **{f"gain.{n}": cfg.init[n] for n in cfg.gains}}]
+    for i, h in enumerate(problem.history, 1):
+        row = {k: v for k, v in h.items() if k != "phi"}
+        history.append({"step": i, "val_loss": math.nan, "n_diverged": math.nan, **row,
+                        **{f"gain.{n}": float(np.exp(h["phi"][j])) for j, n in enumerate(cfg.gains)}})
+    best_step = next((r["step"] for r in history if r["train_loss"] == problem.best_f), 0)
+    spent_loops = problem.evals * n_train + n_val * (len(validations) + 1)
     summary = {
-        "controller": cfg.controller, "tuned": cfg.gains, "loss": cfg.loss, "mode": cfg.mode,
+        "controller": cfg.controller, "tuned": cfg.gains, "loss": cfg.loss, "method": cfg.method,
+        "mode": cfg.mode if gradient_based else None, "stopped": stopped,
+        "budget_s": budget_s, "max_evals": max_evals,
         "loss_before": start_train["loss"], "loss_after": end_train["loss"],
-        "validation_before": start_val["loss"], "validation_after": best["val"], "best_step": best["step"],
-        "steps_run": history[-1]["step"], "stopped_early": stopped_early, "variations_spent": spent,
+        "validation_before": start_val["loss"], "validation_after": end_val, "best_step": best_step,
+        "steps_run": len(problem.history), "evaluations": problem.evals, "forward_passes": problem.n_forward,
+        "gradients": problem.n_gradient, "grad_cost_nominal": problem.grad_cost if gradient_based else None,
+        "grad_cost_measured": grad_cost_measured, "closed_loops_spent": spent_loops,
+        "variations_spent": int(round(spent_loops)),
         "wall_s": wall, "compile_s": compile_s, "peak_bytes_step": mem["step_bytes"],
         "peak_bytes_forward": mem["forward_bytes"], "gains_before": {n: cfg.init[n] for n in cfg.gains},
         "gains_after": tuned, "spec_hash": spec.hash, "ehss_jax": __version__, "jax": jax.__version__,
         "date": datetime.date.today().isoformat(), "train_runs": n_train, "validation_runs": n_val,
-        "substeps": spec.run_substeps,
+        "validations": [{k: v for k, v in r.items() if k != "phi"} for r in validations],
+        "n_diverged_after": end_train["n_diverged"], "substeps": spec.run_substeps,
         **({"accuracy": {k: v for k, v in check.items() if k != "probes"}} if check else {}),
     }
+    log(f"  {cfg.method} stopped ({stopped}) after {wall:.1f} s: training {summary['loss_after']:.4g}, "
+        f"validation {end_val:.4g}")
     out_dir.mkdir(parents=True, exist_ok=True)
     from ..model.params import Setup
     from .table import write_parquet
 
     write_gains_file(out_dir / "gains.json", Setup()._replace(**{cfg.controller: gains}), [cfg.controller],
-                     {"procedure": f"ehss tune {spec.name}", **summary})
+                     {"procedure": f"ehss tune {spec.name} --method {cfg.method}", **summary})
     write_parquet(pd.DataFrame(history), out_dir / "history.parquet",
                   {"kind": "tune_history", "spec": spec.text, **summary})
     atomic_write_bytes(out_dir / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())

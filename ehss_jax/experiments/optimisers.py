@@ -1,0 +1,281 @@
+"""The tuning methods, behind one budgeted problem: the same loss, batch, bounds and accounting for each.
+
+A :class:`Problem` wraps a training loss over log gains ``phi`` (box ``[lo, hi]``). It
+counts what a method spends, keeps the incumbent (the best training loss seen) and its
+history, and raises :class:`Exhausted` when the budget is spent: wall time after
+compilation (``budget_s``) and/or evaluations of the training batch (``max_evals``, a
+gradient counting ``grad_cost`` of them), whichever comes first. Every method only
+calls ``value`` (a forward pass) and ``value_and_grad``, so they
+all see exactly the same problem and pay the same prices.
+
+Methods (``METHODS``):
+
+* ``gradient``: windowed-sensitivity quasi-Newton descent, steps accepted on the true loss (below).
+* ``adam``: Adam (optax) on full-horizon gradients, the earlier tuner, kept to compare.
+* ``nelder-mead``: scipy's Nelder-Mead, restarted from the incumbent when it converges.
+* ``cmaes``: CMA-ES (the ``cma`` package, bounded), restarted when it stops.
+* ``random``: log-uniform random search over the box.
+
+The ``gradient`` method. The sensitivity of a long horizon to the gains of a loop that
+oscillates, or nearly does, grows like exp(growth * t); its direction is then set by a
+few runs' chaotic phase and points nowhere useful (benchmarks/RESULTS.md, issue 12). A
+gradient truncated to windows of W samples (``simulate(..., window=W)``) measures how the
+gains change the error over the next W samples from where the loop actually is, which
+for an oscillating loop is mostly "how much damping"; it is biased but informative. So:
+
+1. within one window length, BFGS on the windowed gradient field: the first step is the
+   normalised gradient times 0.5 (log units, a factor of 1.65), later ones the
+   quasi-Newton step (the gains' scales differ by decades), capped at 2 log units;
+2. each step is backtracked (x0.3) on the true, full-horizon loss until it lowers it:
+   a misleading gradient costs forward passes, never progress;
+3. continuation: when no step helps (a step under 0.02 log units) or a step gains less
+   than 1 %, the window grows 5x, up to the whole horizon, where the gradient is the true
+   one (and steps down to 1e-4 are tried). A cycle that ends without improving stops the
+   method (converged), otherwise a new cycle starts from the shortest window.
+
+What was tried and dropped (measured in benchmarks/RESULTS.md): a normalised,
+RMS-preconditioned gradient step in place of BFGS (slower in curved valleys);
+Levenberg-Marquardt on the worst runs' windowed sensitivities (it drove the derivative
+gain into a poor basin); full-horizon gradients with Adam (the earlier tuner, method
+``adam``).
+
+Assumption: the loss is a deterministic function of ``phi`` (common random numbers:
+the batch fixes every row's noise), so comparing two loss values is meaningful.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .schema import METHODS
+
+
+class Exhausted(Exception):
+    """The budget is spent."""
+
+
+@dataclass
+class Problem:
+    """A budgeted training loss over log gains.
+
+    Args:
+        f: ``phi -> float`` training loss (forward pass).
+        fg: ``(phi, window) -> (float, gradient)``; ``window`` in samples, or None for the
+            whole horizon.
+        lo, hi: the box in log-gain space.
+        phi0: the start.
+        grad_cost: forward-pass equivalents charged per gradient evaluation.
+        runs: closed loops in one evaluation of the training batch.
+        budget_s, max_evals: the budget (None: unbounded; one of them must be set).
+        on_checkpoint: called with the problem every ``checkpoint_every_s`` seconds
+            (and/or ``checkpoint_every_evals`` evaluations); used to validate the incumbent.
+    """
+
+    f: object
+    fg: object
+    lo: np.ndarray
+    hi: np.ndarray
+    phi0: np.ndarray
+    grad_cost: float
+    runs: int
+    budget_s: float | None = None
+    max_evals: float | None = None
+    on_checkpoint: object = None
+    checkpoint_every_s: float | None = None
+    checkpoint_every_evals: float | None = None
+    evals: float = 0.0
+    n_forward: int = 0
+    n_gradient: int = 0
+    best_f: float = math.inf
+    best_phi: np.ndarray | None = None
+    history: list = field(default_factory=list)
+    t0: float = 0.0
+    _next_ck_s: float = 0.0
+    _next_ck_e: float = 0.0
+
+    def start(self):
+        if self.budget_s is None and self.max_evals is None:
+            raise ValueError("a tuning budget needs budget_s or max_evals")
+        self.t0 = time.perf_counter()
+        self._next_ck_s = self.checkpoint_every_s or math.inf
+        self._next_ck_e = self.checkpoint_every_evals or math.inf
+
+    @property
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.t0
+
+    def clip(self, phi) -> np.ndarray:
+        return np.clip(np.asarray(phi, dtype=float), self.lo, self.hi)
+
+    def _charge(self, cost: float):
+        if (self.budget_s is not None and self.elapsed >= self.budget_s) or \
+                (self.max_evals is not None and self.evals + cost > self.max_evals + 1e-9):
+            raise Exhausted
+
+    def _seen(self, phi, value, kind, window=None, grad_norm=math.nan):
+        value = float(value) if np.isfinite(value) else math.inf
+        if value < self.best_f:
+            self.best_f, self.best_phi = value, phi.copy()
+        self.history.append({"kind": kind, "wall_s": self.elapsed, "evaluations": self.evals,
+                             "closed_loops": self.evals * self.runs, "train_loss": value,
+                             "best_train_loss": self.best_f, "window": -1 if window is None else int(window),
+                             "grad_norm": grad_norm, "phi": phi.copy()})
+        if self.on_checkpoint is not None and (self.elapsed >= self._next_ck_s or self.evals >= self._next_ck_e):
+            t = time.perf_counter()
+            self.on_checkpoint(self)
+            self.t0 += time.perf_counter() - t  # validation measures; it is not the method's time
+            while self.elapsed >= self._next_ck_s:
+                self._next_ck_s += self.checkpoint_every_s
+            while self.evals >= self._next_ck_e:
+                self._next_ck_e += self.checkpoint_every_evals
+        return value
+
+    def value(self, phi) -> float:
+        """The training loss at ``phi`` (clipped to the box); one evaluation."""
+        self._charge(1.0)
+        phi = self.clip(phi)
+        v = float(self.f(phi))
+        self.evals += 1.0
+        self.n_forward += 1
+        return self._seen(phi, v, "forward")
+
+    def value_and_grad(self, phi, window=None):
+        """(loss, gradient) at ``phi``; ``grad_cost`` evaluations. Non-finite entries are zeroed."""
+        self._charge(self.grad_cost)
+        phi = self.clip(phi)
+        v, g = self.fg(phi, window)
+        g = np.asarray(g, dtype=float)
+        g = np.where(np.isfinite(g), g, 0.0)
+        self.evals += self.grad_cost
+        self.n_gradient += 1
+        return self._seen(phi, float(v), "gradient", window, float(np.linalg.norm(g))), g
+
+
+# --- methods: each runs until the budget raises Exhausted (or it converges) -------------
+
+def gradient(p: Problem, rng, settings: dict):
+    """Windowed-sensitivity quasi-Newton descent, steps accepted on the true loss (module docstring)."""
+    n = settings["horizon_samples"]
+    w0 = max(1, min(n, int(settings["window0_samples"])))
+    growth, delta0, delta_max = 5, 0.5, 2.0
+    k = len(p.phi0)
+    phi = p.clip(p.phi0)
+    f = p.value(phi)
+    while True:
+        f_cycle, w = f, w0
+        while True:  # one window: BFGS on its gradient field
+            full = w >= n
+            # A windowed field is biased: below a 2 % step or a 1 % gain its detail is not
+            # worth forward passes, and the window grows. The full horizon's is the true one.
+            delta_min, slow = (1e-4, 0.0) if full else (0.02, 0.01)
+            _, g = p.value_and_grad(phi, None if full else w)
+            gn = np.linalg.norm(g)
+            H = np.eye(k) * (delta0 / gn if gn > 0 else 0.0)
+            moved_here = False
+            while gn > 0:
+                d = -H @ g
+                size = np.linalg.norm(d)
+                if size > delta_max:
+                    d *= delta_max / size
+                t, moved = 1.0, False
+                while t * np.linalg.norm(d) >= delta_min:
+                    cand = p.clip(phi + t * d)
+                    if np.array_equal(cand, phi):
+                        break  # pinned against the box in this direction
+                    fc = p.value(cand)
+                    if fc < f:
+                        moved = True
+                        break
+                    t *= 0.3
+                if not moved:
+                    break
+                gain = (f - fc) / max(abs(f), 1e-300)
+                phi, f, moved_here, s_ = cand, fc, True, cand - phi
+                if gain < slow:
+                    break  # the window's field has little more to give
+                _, g_new = p.value_and_grad(phi, None if full else w)
+                y = g_new - g
+                g = g_new
+                sy = float(s_ @ y)
+                if sy > 1e-12 * np.linalg.norm(s_) * np.linalg.norm(y):
+                    rho = 1.0 / sy
+                    V = np.eye(k) - rho * np.outer(s_, y)
+                    H = V @ H @ V.T + rho * np.outer(s_, s_)
+                gn = np.linalg.norm(g)
+            if full and not moved_here:
+                break
+            if not full:
+                w = min(w * growth, n)
+        if not f < f_cycle:
+            return "converged"
+
+
+def adam(p: Problem, rng, settings: dict):
+    """optax Adam (or SGD) on full-horizon gradients: clip, schedule, projection (the earlier tuner)."""
+    import jax.numpy as jnp
+    import optax
+
+    opt = settings["optax"]
+    phi = jnp.asarray(p.clip(p.phi0))
+    state = opt.init(phi)
+    for _ in range(settings["steps"]):
+        _, g = p.value_and_grad(np.asarray(phi))
+        updates, state = opt.update(jnp.asarray(g, phi.dtype), state, phi)
+        phi = jnp.asarray(p.clip(optax.apply_updates(phi, updates)), phi.dtype)
+    p.value(np.asarray(phi))
+    return "steps done"
+
+
+def nelder_mead(p: Problem, rng, settings: dict):
+    """scipy Nelder-Mead in log-gain space (clipped to the box), initial simplex +-0.5 per gain,
+    restarted from the incumbent whenever it converges."""
+    from scipy.optimize import minimize
+
+    x0 = p.clip(p.phi0)
+    k = len(x0)
+    while True:
+        simplex = np.vstack([x0] + [p.clip(x0 + 0.5 * np.eye(k)[i] * (1 if x0[i] + 0.5 <= p.hi[i] else -1))
+                                    for i in range(k)])
+        minimize(p.value, x0, method="Nelder-Mead",
+                 options={"initial_simplex": simplex, "xatol": 1e-4, "fatol": 1e-7, "maxfev": 10**9})
+        x0 = p.best_phi.copy()
+
+
+def cmaes(p: Problem, rng, settings: dict):
+    """CMA-ES (``cma``), sigma0 0.5 in log units, bounded by the box, restarted when it stops."""
+    import cma
+
+    x0 = p.clip(p.phi0)
+    seed = int(rng.integers(1, 2**31 - 1))
+    while True:
+        es = cma.CMAEvolutionStrategy(x0, 0.5, {"bounds": [list(p.lo), list(p.hi)], "seed": seed,
+                                                "verbose": -9, "tolfun": 1e-9})
+        while not es.stop():
+            xs = es.ask()
+            es.tell(xs, [p.value(x) for x in xs])
+        x0, seed = p.best_phi.copy(), seed + 1
+
+
+def random_search(p: Problem, rng, settings: dict):
+    """The start, then points log-uniform over the box."""
+    p.value(p.phi0)
+    while True:
+        p.value(rng.uniform(p.lo, p.hi))
+
+
+RUNNERS = {"gradient": gradient, "adam": adam, "nelder-mead": nelder_mead, "cmaes": cmaes, "random": random_search}
+
+
+def run(method: str, problem: Problem, seed: int, settings: dict) -> str:
+    """Run ``method`` on ``problem`` until its budget is spent (or it converges); returns why it stopped."""
+    if method not in RUNNERS:
+        raise ValueError(f"unknown method {method!r}; allowed: {', '.join(METHODS)}")
+    problem.start()
+    try:
+        return RUNNERS[method](problem, np.random.default_rng(seed), settings)
+    except Exhausted:
+        return "budget spent"
