@@ -80,12 +80,15 @@ def report(tmp_path_factory):
     tune_spec = parse_spec(SWEEP.format(kind="tune", body=MC).replace('["pid", "bsc", "wfc"]', '["pid"]')
                            + '[tune]\ngains = ["kp", "ki"]\nmax_evals = 6\nvalidation_n = 2\n')
     run_tune(tune_spec, tune_config(tune_spec), d / "tune", log=lambda s: None)
+    cfg_r = tune_config(tune_spec)
+    cfg_r.method = "random"  # a second method on the same problem: the comparison figure
+    run_tune(tune_spec, cfg_r, d / "tune_random", log=lambda s: None)
     # Table 2's kind of dataset (nominal rows, trajectories recorded), short
     t2 = table_spec(paper()._replace(scenario=Scenario(settle=0.2)), SimConfig(duration=0.6, precision="float32",
                                                                                substeps=4))
     run_sweep(t2, d / "paper_table2", quiet=True, devices=ONE)
     out = d / "report"
-    build_report([d / "paper_table2", d / "grid", d / "mc", d / "tune"], out)
+    build_report([d / "paper_table2", d / "grid", d / "mc", d / "tune", d / "tune_random"], out)
     page = Page()
     page.feed((out / "index.html").read_text())
     return d, out, page
@@ -105,8 +108,10 @@ def test_every_figure_is_a_png_and_every_reference_resolves(report):
     text = (out / "index.html").read_text()
     assert "http://" not in text and "https://" not in text  # self-contained
     for section in ("Table 2 in simulation", "Tracking and error over time", "Robustness maps",
-                    "Monte Carlo: small_mc", "Sensitivity: small_mc", "Tuning", "Provenance"):
+                    "Monte Carlo: small_mc", "Sensitivity: small_mc", "Tuning", "PID: methods compared",
+                    "Provenance"):
         assert section in text, section
+    assert (out / "methods_pid.png").is_file()
 
 
 def test_table_numbers_equal_the_data(report):

@@ -29,7 +29,7 @@ for an oscillating loop is mostly "how much damping"; it is biased but informati
 2. each step is backtracked (x0.3) on the true, full-horizon loss until it lowers it:
    a misleading gradient costs forward passes, never progress;
 3. continuation: when no step helps (a step under 0.02 log units) or a step gains less
-   than 1 %, the window grows 5x, up to the whole horizon, where the gradient is the true
+   than 10 %, the window grows 5x, up to the whole horizon, where the gradient is the true
    one (and steps down to 1e-4 are tried). A cycle that ends without improving stops the
    method (converged), otherwise a new cycle starts from the shortest window.
 
@@ -169,9 +169,9 @@ def gradient(p: Problem, rng, settings: dict):
         f_cycle, w = f, w0
         while True:  # one window: BFGS on its gradient field
             full = w >= n
-            # A windowed field is biased: below a 2 % step or a 1 % gain its detail is not
+            # A windowed field is biased: below a 2 % step or a 10 % gain its detail is not
             # worth forward passes, and the window grows. The full horizon's is the true one.
-            delta_min, slow = (1e-4, 0.0) if full else (0.02, 0.01)
+            delta_min, slow = (1e-4, 0.0) if full else (0.02, 0.1)
             _, g = p.value_and_grad(phi, None if full else w)
             gn = np.linalg.norm(g)
             H = np.eye(k) * (delta0 / gn if gn > 0 else 0.0)

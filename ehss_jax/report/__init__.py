@@ -301,13 +301,25 @@ def _tune_section(tunes: list, out: Path) -> str:
     if not tunes:
         return ""
     parts = ['<h2 id="tuning">Tuning</h2>']
+    by_ctrl: dict = {}
+    for path, s in tunes:
+        by_ctrl.setdefault(s["controller"], []).append((path, s))
+    for c, group in by_ctrl.items():
+        methods = {s.get("method", "gradient") for _, s in group}
+        if len(methods) > 1:  # a method comparison: validation against wall time, one line each
+            hists = {f"{s.get('method', 'gradient')} ({_fmt(s.get('validation_after'))})":
+                     pd.read_parquet(p / "history.parquet") for p, s in group}
+            f = fig.method_curves(hists, f"{LABELS[c]}: tuning methods, validation loss of the incumbent",
+                                  f"methods_{c}.png", out)
+            parts.append(f"<h3>{_e(LABELS[c])}: methods compared</h3><p>Each method's best training point, "
+                         "validated on held-out plants as it ran (same problem and budget).</p>" + _img(f, f))
     for path, s in tunes:
         hist = pd.read_parquet(path / "history.parquet")
         c = s["controller"]
         f = fig.loss_curves(hist, f"{LABELS[c]}: {s.get('loss', '')} loss", f"loss_{c}_{path.name}.png", out)
         g = pd.DataFrame({"gain": list(s["gains_after"]), "before": [s["gains_before"][k] for k in s["gains_after"]],
                           "after": list(s["gains_after"].values())})
-        parts.append(f"<h3>{_e(LABELS[c])} ({_e(path.name)})</h3><p>training loss {_fmt(s['loss_before'])} &rarr; "
+        parts.append(f"<h3>{_e(LABELS[c])} ({_e(path.name)}, {_e(s.get('method', 'gradient'))})</h3><p>training loss {_fmt(s['loss_before'])} &rarr; "
                      f"{_fmt(s['loss_after'])}, validation {_fmt(s.get('validation_before'))} &rarr; "
                      f"{_fmt(s.get('validation_after'))} (best step {_e(s.get('best_step'))}), "
                      f"{_e(s.get('variations_spent'))} variations, {_fmt(s.get('wall_s'))} s.</p>"

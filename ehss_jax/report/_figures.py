@@ -159,6 +159,18 @@ def sensitivity(corr: pd.DataFrame, title: str, name: str, out: Path,
     return _save(fig, out, name)
 
 
+def method_curves(hists: dict, title: str, name: str, out: Path) -> str:
+    """Validation loss of each method's incumbent against wall time (one line per method)."""
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for label, hist in hists.items():
+        v = hist.dropna(subset=["val_loss"])
+        ax.step(v["wall_s"], v["val_loss"], where="post", marker="o", ms=3, label=label)
+    ax.set_yscale("log")
+    ax.set_xlabel("wall time after compilation [s]")
+    ax.set_ylabel("validation loss [mm]")
+    return _finish(fig, ax, title, out, name)
+
+
 def loss_curves(hist: pd.DataFrame, title: str, name: str, out: Path) -> str:
     fig, ax = plt.subplots(figsize=(6.5, 4))
     ax.plot(hist["step"], hist["train_loss"], label="training")
