@@ -210,6 +210,12 @@ def test_bad_tune_spec(extra, message):
     assert message in str(exc.value)
 
 
+def test_a_method_needs_a_budget():
+    with pytest.raises(SpecError) as exc:
+        spec_and_cfg(tune_text("pid").replace("max_evals = 12\n", ""))
+    assert "tune.budget_s or tune.max_evals: method gradient needs a budget" in str(exc.value)
+
+
 def test_zero_initial_gain_needs_an_init():
     with pytest.raises(SpecError) as exc:
         spec_and_cfg(tune_text("wfc", gains=["k1", "G1"]).replace("[tune]", "[gains.wfc]\nG1 = 0.0\n[tune]"))

@@ -138,6 +138,9 @@ def tune_config(spec: Spec) -> TuneConfig:
     for n in t.get("bounds", {}):
         if n not in names:
             raise SpecError(f"tune.bounds.{n}: not a tuned gain ({', '.join(names)})")
+    if cfg.method != "adam" and cfg.budget_s is None and cfg.max_evals is None:
+        raise SpecError(f"tune.budget_s or tune.max_evals: method {cfg.method} needs a budget "
+                        "(wall seconds after compilation, or training-batch evaluations)")
     n_steps = spec.n_steps
     if cfg.mode == "reverse":
         if cfg.checkpoint_every == 0:
