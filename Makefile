@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test table sweep tune bench bench-tune report clean
+.PHONY: install test table sweep sweep-nominal tune robust-gains bench bench-tune report clean
 
 # The venv is rebuilt when pyproject.toml changes (the stamp is older than it).
 $(STAMP): pyproject.toml
@@ -24,11 +24,31 @@ test: $(STAMP)
 sweep: $(STAMP)
 	$(BIN)/ehss sweep sweeps/monte_carlo.toml
 
+# The same Monte Carlo with the nominal-plant gain set, for the report's comparison.
+sweep-nominal: $(STAMP)
+	$(BIN)/ehss sweep sweeps/monte_carlo.toml --gains nominal --out results/monte_carlo_nominal
+
+# The shipped default gains (ehss_jax/data/robust_gains.json): each controller tuned by one
+# procedure over the Monte Carlo box (sweeps/robust_*.toml) with method gradient and with
+# nelder-mead at the same budget; per controller the lower validation loss is kept, with the
+# provenance of both. BSC runs before w/FC, whose candidate starts are BSC's designs.
+# About 20 minutes on 2 cores; reproducible bit for bit (the budget counts evaluations).
+robust-gains: $(STAMP)
+	for c in pid bsc wfc; do for m in gradient nelder-mead; do \
+		$(BIN)/ehss tune sweeps/robust_$$c.toml --quiet --method $$m --out results/robust/robust_$$c/$$m || exit 1; \
+	done; done
+	$(BIN)/ehss merge-gains --pick validation $(foreach c,pid bsc wfc,$(foreach m,gradient nelder-mead,results/robust/robust_$(c)/$(m)/gains.json)) \
+		--out ehss_jax/data/robust_gains.json \
+		--note "make robust-gains: ehss tune sweeps/robust_{pid,bsc,wfc}.toml --method gradient|nelder-mead, the lower validation loss kept"
+
 # Tune all three controllers by the same procedure, then Table 2 with the tuned gains.
 TUNED := results/tune/tune_pid/gains.json results/tune/tune_bsc/gains.json results/tune/tune_wfc/gains.json
 tune: $(STAMP)
 	for c in pid bsc wfc; do $(BIN)/ehss tune sweeps/tune_$$c.toml --quiet || exit 1; done
 	$(BIN)/ehss table $(foreach g,$(TUNED),--gains $(g)) --out results/table2_tuned.parquet
+
+# the robust-gains tuning runs, where make robust-gains has left them (the report then compares their methods)
+ROBUST_RUNS = $(patsubst %/summary.json,%,$(wildcard results/robust/robust_*/*/summary.json))
 
 # The report on the default datasets; each is produced first if missing (sweeps resume, so a
 # finished one costs nothing).
@@ -36,12 +56,15 @@ tune: $(STAMP)
 # the report itself simulates nothing.
 report: $(STAMP)
 	$(BIN)/ehss sweep sweeps/monte_carlo.toml --quiet
+	$(BIN)/ehss sweep sweeps/monte_carlo.toml --quiet --gains nominal --out results/monte_carlo_nominal
 	$(BIN)/ehss sweep sweeps/robustness_map.toml --quiet
 	$(BIN)/ehss sweep sweeps/paper_table2.toml --quiet
 	test -f results/tune/tune_wfc/gains.json || $(MAKE) tune
 	$(BIN)/ehss sweep sweeps/paper_table2.toml --quiet $(foreach g,$(TUNED),--gains $(g)) --out results/paper_table2_tuned
-	$(BIN)/ehss report results/paper_table2 results/paper_table2_tuned results/monte_carlo results/robustness_map \
-		results/tune/tune_pid results/tune/tune_bsc results/tune/tune_wfc --out results/report
+	$(BIN)/ehss sweep sweeps/paper_table2.toml --quiet --gains nominal --out results/paper_table2_nominal
+	$(BIN)/ehss report results/paper_table2 results/paper_table2_nominal results/paper_table2_tuned \
+		results/monte_carlo results/monte_carlo_nominal results/robustness_map \
+		results/tune/tune_pid results/tune/tune_bsc results/tune/tune_wfc $(ROBUST_RUNS) --out results/report
 
 # Throughput against numpy and scipy, side by side (figures appended to benchmarks/RESULTS.md).
 bench: $(STAMP)

@@ -42,7 +42,7 @@ def main(argv=None):
     ehss_jax.configure_cpu()
     ehss_jax.enable_x64()
     methods = args.methods.split(",")
-    lines = [f"\n## Tuning methods at the same wall-time budget ({datetime.date.today().isoformat()})\n",
+    lines = [f"\n## Tuning methods at the same budget ({datetime.date.today().isoformat()})\n",
              f"`python benchmarks/tune_compare.py {' '.join(args.specs)}"
              + (f" --budget-s {args.budget_s:g}" if args.budget_s else "")
              + (f" --validation-n {args.validation_n}" if args.validation_n else "")
@@ -66,7 +66,9 @@ def main(argv=None):
         lines += [f"\n### {spec.name}: {cfg.controller}, tuned {', '.join(cfg.gains)}; {cfg.loss} loss over "
                   f"{rows[0]['train_runs']} training runs, validated on {rows[0]['validation_runs']} held-out runs "
                   f"({spec.precision}, {spec.duration:g} s, {spec.run_substeps} substeps); budget "
-                  f"{cfg.budget_s:g} s each. Start: training {rows[0]['loss_before']:.4g}, validation "
+                  + " and ".join(x for x in (f"{cfg.budget_s:g} s" if cfg.budget_s else "",
+                                             f"{cfg.max_evals:g} evaluations" if cfg.max_evals else "") if x)
+                  + f" each. Start: training {rows[0]['loss_before']:.4g}, validation "
                   f"{rows[0]['validation_before']:.4g}.\n",
                   "| method | validation loss | training loss | evaluations | closed loops | gradients | "
                   "gradient price (forward passes, measured) | stopped | wall s | compile s |",

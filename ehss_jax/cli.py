@@ -40,8 +40,9 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sensors", choices=sorted(SENSOR_PRESETS), default="bench", help="sensor preset (default bench)")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="GROUP.FIELD=VALUE",
                    help="override a parameter, e.g. plant.m=80, friction.sigma0=1e6, pid.kp=400 (repeatable)")
-    p.add_argument("--gains", metavar="FILE.json", action="append", default=[],
-                   help="gains file applied over the shipped defaults (repeatable, later files win)")
+    p.add_argument("--gains", metavar="FILE.json|robust|nominal", action="append", default=[],
+                   help="gains file, or a shipped set (robust, the default; nominal, tuned on the nominal plant "
+                        "only), applied over the defaults (repeatable, later ones win)")
     p.add_argument("--duration", type=_number("--duration"), default=8.0, help="simulated time [s] (default 8)")
     p.add_argument("--rate", type=_number("--rate"), default=1000.0, help="control sample rate [Hz]")
     p.add_argument("--substeps", default="auto",
@@ -75,8 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace a different dataset in the output directory")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--chunk-size", type=int, help="rows per compiled batch (overrides the spec)")
-    p.add_argument("--gains", metavar="FILE.json", action="append", default=[],
-                   help="gains file applied over the spec's gains (repeatable, later files win)")
+    p.add_argument("--gains", metavar="FILE.json|robust|nominal", action="append", default=[],
+                   help="gains file, or a shipped set (robust, nominal), applied over the spec's gains "
+                        "(repeatable, later ones win)")
     p.add_argument("--precision", choices=("float32", "float64"), help="overrides the spec")
     p.add_argument("--conditioning", action="store_true",
                    help="also run every row at one substep more and flag ill-conditioned rows (about 2x the cost)")
@@ -100,7 +102,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("inputs", nargs="+", metavar="RESULTS_DIR", help="sweep dataset or tuning output directories")
     p.add_argument("--out", metavar="DIR", default="results/report", help="report folder (default results/report)")
 
-    p = sub.add_parser("search-gains", help="rerun the seeded search that produced the default gains")
+    p = sub.add_parser("merge-gains", help="combine gains files (e.g. one ehss tune output per controller) into one, "
+                                           "keeping each one's provenance")
+    p.add_argument("files", nargs="+", metavar="FILE.json", help="gains files; each controller may come from one only")
+    p.add_argument("--note", default="", help="a line on how the set was made, stored in _meta")
+    p.add_argument("--pick", choices=("validation",),
+                   help="several files may give a controller: keep the one with the lowest validation loss")
+    p.add_argument("--out", metavar="FILE.json", required=True, help="where to write the combined gains file")
+
+    p = sub.add_parser("search-gains", help="rerun the seeded nominal-plant search that produced the 'nominal' gain set")
     p.add_argument("--n", type=int, default=256, help="candidates per round per controller (default 256)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--precision", choices=("float32", "float64"), default="float64")
@@ -224,11 +234,14 @@ def cmd_table(args) -> int:
     config = _config_from(args)
     if args.out and not args.out.endswith(".parquet"):
         raise UsageError(f"--out = '{args.out}' must name a .parquet file")
+    from .experiments.gains import DEFAULT_SET
+
     t0 = time.perf_counter()
     df, timing = run_table(setup, config, args.seed, substeps=_substeps_from(args), tolerance_um=args.tolerance_um)
     wall = time.perf_counter() - t0
     print(f"Table 2 in simulation ({args.sensors} sensors, {args.precision}, {args.duration:g} s, "
-          f"metrics after {float(setup.scenario.settle):g} s, seed {args.seed})")
+          f"metrics after {float(setup.scenario.settle):g} s, seed {args.seed}; gains: "
+          f"{', '.join(args.gains) if args.gains else DEFAULT_SET})")
     print(format_table(df))
     print(f"{wall:.1f} s including compilation (15 closed loops x {config.n_steps} samples x "
           f"{timing['substeps']} substeps; the rows of 'ehss sweep sweeps/paper_table2.toml')")
@@ -236,7 +249,7 @@ def cmd_table(args) -> int:
         print(_accuracy_line(timing["accuracy"]))
     if args.out:
         meta = {"kind": "table2", "sensors": args.sensors, "precision": args.precision, "seed": args.seed,
-                "duration_s": args.duration, "sets": args.sets, "gains": args.gains or ["default"],
+                "duration_s": args.duration, "sets": args.sets, "gains": args.gains or [DEFAULT_SET],
                 "ordering": ordering(df), "ehss_jax": __version__, "jax": jax.__version__, **timing}
         write_parquet(df, args.out, meta)
         print(f"wrote {args.out}")
@@ -266,6 +279,15 @@ def cmd_search_gains(args) -> int:
                              log=lambda s: print(s, file=sys.stderr))
     write_gains_file(args.out, setup, NAMES, meta)
     print(json.dumps(meta["results"]))
+    return 0
+
+
+def cmd_merge_gains(args) -> int:
+    from .experiments.gains import merge_gains_files, write_gains_data
+
+    data = merge_gains_files(args.files, note=args.note, pick=args.pick)
+    write_gains_data(args.out, data)
+    print(f"wrote {args.out}: " + ", ".join(c for c in data if not c.startswith("_")))
     return 0
 
 
@@ -380,7 +402,7 @@ def cmd_report(args) -> int:
 
 
 COMMANDS = {"simulate": cmd_simulate, "table": cmd_table, "sweep": cmd_sweep, "tune": cmd_tune, "report": cmd_report,
-            "search-gains": cmd_search_gains}
+            "search-gains": cmd_search_gains, "merge-gains": cmd_merge_gains}
 
 
 def main(argv=None) -> int:

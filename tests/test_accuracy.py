@@ -18,10 +18,12 @@ from ehss_jax.experiments.variations import rows, setup_from_columns
 from ehss_jax.experiments import store
 from ehss_jax.simulate import TRAJ_FIELDS, row_key, simulate_jit
 
-# A stiff plant (20 kg, beta 1.4e9, 200 Hz valve, sigma0 1e8) under BSC at a 500 Hz control
-# rate: 2 ms samples, so a few substeps are far too coarse (measured: 11 um at 2, 0.85 at 4).
+# A stiff plant (20 kg, beta 1.4e9, 200 Hz valve, sigma0 1e8) under the nominal-plant BSC (its
+# stiff gains; the robust defaults are gentler) at a 500 Hz control rate: 2 ms samples, so a
+# few substeps are far too coarse (measured: 11 um at 2, 0.85 at 4).
 STIFF = """
 name = "stiff"
+gains_file = "nominal"
 precision = "float64"
 duration = 1.0
 settle = 0.2

@@ -114,7 +114,8 @@ def test_set_overrides_reach_the_simulation(capsys):
 
 def test_table_prints_and_writes_parquet(capsys, tmp_path):
     out_file = tmp_path / "t2.parquet"
-    rc, out, _ = run(capsys, "table", "--duration", "2", "--out", str(out_file))  # 2 s as elsewhere: one compile
+    # 2 s as elsewhere (one compile); an explicit count: the auto check on these rows is test_evaluator's
+    rc, out, _ = run(capsys, "table", "--duration", "2", "--substeps", "3", "--out", str(out_file))
     assert rc == 0
     assert "ordering held in" in out and "w/FC" in out and "ours / paper" in out
     df = pd.read_parquet(out_file)

@@ -87,8 +87,11 @@ def report(tmp_path_factory):
     t2 = table_spec(paper()._replace(scenario=Scenario(settle=0.2)), SimConfig(duration=0.6, precision="float32",
                                                                                substeps=4))
     run_sweep(t2, d / "paper_table2", quiet=True, devices=ONE)
+    import shutil
+
+    shutil.copytree(d / "mc", d / "mc2")  # a second dataset of the same spec: the gain-set comparison
     out = d / "report"
-    build_report([d / "paper_table2", d / "grid", d / "mc", d / "tune", d / "tune_random"], out)
+    build_report([d / "paper_table2", d / "grid", d / "mc", d / "mc2", d / "tune", d / "tune_random"], out)
     page = Page()
     page.feed((out / "index.html").read_text())
     return d, out, page
@@ -108,10 +111,13 @@ def test_every_figure_is_a_png_and_every_reference_resolves(report):
     text = (out / "index.html").read_text()
     assert "http://" not in text and "https://" not in text  # self-contained
     for section in ("Table 2 in simulation", "Tracking and error over time", "Robustness maps",
-                    "Monte Carlo: small_mc", "Sensitivity: small_mc", "Tuning", "PID: methods compared",
+                    "Monte Carlo: small_mc (mc)", "Sensitivity: small_mc", "Tuning", "PID: methods compared",
+                    "Monte Carlo small_mc: gain sets compared",
                     "Provenance"):
         assert section in text, section
-    assert (out / "methods_pid.png").is_file()
+    assert (out / "methods_pid.png").is_file() and (out / "cdf_compare_small_mc.png").is_file()
+    # the gain set is read from the rows' own gain columns (float32 runs: rounded values)
+    assert "with the <b>robust</b> gain set" in text
 
 
 def test_table_numbers_equal_the_data(report):
@@ -131,9 +137,11 @@ def test_table_numbers_equal_the_data(report):
     # Monte Carlo: medians and the worst rows against the dataset itself
     df = pd.read_parquet(d / "mc")
     med = [df[(df.controller == c) & ~df.diverged]["rmse_mm"].median() for c in ("pid", "bsc", "wfc")]
-    np.testing.assert_allclose(cells[("mc_summary_small_mc", "median_rmse_mm")], med, rtol=1e-12)
-    ids = cells[("worst_small_mc", "variation_id")]
-    rmse = cells[("worst_small_mc", "rmse_mm")]
+    np.testing.assert_allclose(cells[("mc_summary_mc", "median_rmse_mm")], med, rtol=1e-12)
+    # the comparison of the two datasets (here the same rows twice): each one's medians
+    np.testing.assert_allclose(cells[("mc_compare_small_mc", "median_rmse_mm")], med + med, rtol=1e-12)
+    ids = cells[("worst_mc", "variation_id")]
+    rmse = cells[("worst_mc", "rmse_mm")]
     by_id = df.set_index("variation_id")
     for i, r in zip(ids, rmse):
         ref = by_id.loc[int(i), "rmse_mm"]

@@ -50,7 +50,8 @@ def spec_and_cfg(text):
 def test_gradient_matches_central_differences(ctrl):
     """Forward-mode gradient of the batch loss against central differences in log-gain space
     (clean sensors and float64, so the loss is smooth at the scale of the difference step);
-    reverse mode through the checkpointed scan gives the same gradient."""
+    for w/FC, whose specs take it in reverse mode, reverse mode through the checkpointed scan
+    gives the same gradient."""
     spec, cfg = spec_and_cfg(tune_text(ctrl, head_extra="[sampling]\nn = 2\n[params.plant]\n"
                                              "m = { dist = \"uniform\", low = 30.0, high = 60.0 }"))
     batch = make_batch(spec, spec.seed, spec.n_samples)
@@ -64,6 +65,8 @@ def test_gradient_matches_central_differences(ctrl):
     scale = np.max(np.abs(fd))
     assert scale > 0
     np.testing.assert_allclose(g_fwd, fd, rtol=2e-3, atol=2e-3 * scale)
+    if ctrl != "wfc":
+        return  # the reverse pass is the same engine code for every controller; one check suffices
     rev_cfg = spec.config()._replace(checkpoint_every=20)
     r_loss = make_loss(spec, cfg, rev_cfg)
     g_rev = np.asarray(jax.jit(jax.grad(lambda p: r_loss(p, batch)[0]))(phi))
@@ -171,12 +174,13 @@ def test_tuned_gains_file_round_trips_into_table(tmp_path, capsys):
     assert set(data) == {"bsc", "_meta"} and data["bsc"]["k1"] == pytest.approx(info["gains_after"]["k1"])
     out = tmp_path / "table.parquet"
     # 2 s, as the other tests that run the table: the same block programs, compiled once
-    assert cli.main(["table", "--duration", "2", "--gains", str(gains_file), "--out", str(out)]) == 0
+    assert cli.main(["table", "--duration", "2", "--substeps", "3", "--gains", str(gains_file), "--out", str(out)]) == 0
     capsys.readouterr()
     df = pd.read_parquet(out)
     row = df[(df.scenario == "s30_050") & (df.controller == "bsc")].iloc[0]
     sets = [f"bsc.{k}={v!r}" for k, v in data["bsc"].items()]
-    argv = ["simulate", "--controller", "bsc", "--scenario", "s30_050", "--duration", "2", "--seed", "0"]
+    argv = ["simulate", "--controller", "bsc", "--scenario", "s30_050", "--duration", "2", "--seed", "0",
+            "--substeps", "3"]  # the table's count (the auto check is test_accuracy's)
     assert cli.main(argv + sum((["--set", s] for s in sets), [])) == 0
     direct = json.loads(capsys.readouterr().out)
     # simulate draws the table row's noise, but a single run's program rounds differently from a
@@ -236,3 +240,48 @@ def test_tune_cli_rejects_bad_options(tmp_path, capsys, argv, message):
     assert exc.value.code == 2
     assert message in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_a_better_candidate_start_is_taken_and_paid_for(tmp_path):
+    """``starts``: each candidate start costs one evaluation; the method begins from the best."""
+    from ehss_jax.experiments.gains import shipped_gains
+
+    text = tune_text("pid", tune_extra='method = "random"\nmax_evals = 6\nstarts = ["nominal"]\n'
+                                       "[tune.init]\nkp = 60.0\nki = 200.0\nkd = 0.05")
+    spec, cfg = spec_and_cfg(text)
+    assert cfg.starts == [("nominal", {n: shipped_gains("nominal")["pid"][n] for n in cfg.gains})]
+    info = run_tune(spec, cfg, tmp_path / "s", log=lambda s: None)
+    losses = info["start_losses"]
+    assert set(losses) == {"init", "nominal"} and losses["nominal"] < losses["init"]
+    assert info["start"] == "nominal" and info["loss_after"] <= losses["nominal"]
+    assert info["evaluations"] <= 6
+    assert losses["init"] == pytest.approx(info["loss_before"], rel=1e-12)
+
+
+def test_a_bsc_design_is_a_wfc_start_through_the_nesting(tmp_path):
+    """w/FC with BSC's k1 and k2, k3 (split over the summed parts) and its integral and adaptation
+    gains at their lower bounds: the start a BSC gains file gives a w/FC tuning."""
+    f = tmp_path / "b.json"
+    f.write_text(json.dumps({"bsc": {"k1": 150.0, "k2": 9000.0, "k3": 400.0}}))
+    spec, cfg = spec_and_cfg(tune_text("wfc", tune_extra=f'starts = ["{f}"]'))
+    (_, g), = cfg.starts
+    w = spec.gains["wfc"]
+    assert g["k1"] == 150.0
+    assert g["k2s1"] + float(w.k2s2) == pytest.approx(9000.0) and g["k3s1"] + float(w.k3s2) == pytest.approx(400.0)
+    for n in ("kI", "gamma1", "G4"):
+        assert g[n] == cfg.bounds[n][0]
+
+
+@pytest.mark.parametrize("starts,message", [('["missing.json"]', "tune.starts\\[0\\].*does not exist"),
+                                            ("[3]", "tune.starts\\[0\\]"),
+                                            ('"nominal"', "tune.starts")])
+def test_bad_starts_are_named(tmp_path, starts, message):
+    with pytest.raises(SpecError, match=message):
+        spec_and_cfg(tune_text("pid", tune_extra=f"starts = {starts}"))
+
+
+def test_a_start_file_without_the_controller_is_refused(tmp_path):
+    f = tmp_path / "p.json"
+    f.write_text(json.dumps({"pid": {"kp": 100.0}}))
+    with pytest.raises(SpecError, match="no bsc gains"):
+        spec_and_cfg(tune_text("bsc", tune_extra=f'starts = ["{f}"]'))

@@ -2,11 +2,24 @@
 
 Any subset of controllers and fields may be given; missing fields keep their
 defaults. Keys starting with ``_`` are metadata (how the gains were obtained).
+
+Two gain sets ship with the package, each with its provenance in ``_meta``, and are
+selected by name wherever a gains file is accepted (``--gains nominal``,
+``gains_file = "nominal"``):
+
+* ``robust`` (the default): each controller tuned by one procedure over
+  sweeps/monte_carlo.toml's uncertainty box (``make robust-gains``);
+* ``nominal``: the earlier defaults, a seeded search on the nominal plant alone
+  (``ehss search-gains``).
+
+A name is looked up before a path, so a file called ``nominal`` in the working directory
+is given as ``./nominal``.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from importlib import resources
@@ -14,11 +27,22 @@ from pathlib import Path
 
 from ..model.params import GAINS_TYPES, ParamError, Setup, check_value, suggest
 
-DEFAULT_GAINS_RESOURCE = "default_gains.json"
+GAIN_SETS = {"robust": "robust_gains.json", "nominal": "nominal_gains.json"}
+DEFAULT_SET = "robust"
+
+
+def shipped_gains(name: str, meta: bool = False) -> dict:
+    """A shipped gain set by name (``GAIN_SETS``), parsed; with ``meta``, its ``_meta`` instead."""
+    if name not in GAIN_SETS:
+        raise ParamError(f"unknown gain set '{name}'{suggest(name, GAIN_SETS)}; allowed: {', '.join(GAIN_SETS)}")
+    data = json.loads(resources.files("ehss_jax.data").joinpath(GAIN_SETS[name]).read_text())
+    return data.get("_meta", {}) if meta else parse_gains(data, source=GAIN_SETS[name])
 
 
 def read_gains_file(path) -> dict:
-    """Parse a gains file into ``{controller: {field: float}}`` (validated)."""
+    """Parse a gains file, or a shipped set named in ``GAIN_SETS``, into ``{controller: {field: float}}`` (validated)."""
+    if isinstance(path, str) and path in GAIN_SETS:
+        return shipped_gains(path)
     try:
         data = json.loads(Path(path).read_text(encoding="utf-8"))
     except FileNotFoundError:
@@ -63,11 +87,8 @@ def apply_gains(setup: Setup, gains: dict) -> Setup:
 
 
 def default_gains() -> dict:
-    """The shipped default gains (see the ``_meta`` note in the file for their origin)."""
-    ref = resources.files("ehss_jax.data").joinpath(DEFAULT_GAINS_RESOURCE)
-    if not ref.is_file():
-        return {}
-    return parse_gains(json.loads(ref.read_text()), source=DEFAULT_GAINS_RESOURCE)
+    """The default gain set (``DEFAULT_SET``; its ``_meta`` says how it was obtained)."""
+    return shipped_gains(DEFAULT_SET)
 
 
 def write_gains_file(path, setup: Setup, controllers, meta: dict | None = None) -> None:
@@ -75,6 +96,10 @@ def write_gains_file(path, setup: Setup, controllers, meta: dict | None = None) 
     data = {c: {k: float(v) for k, v in getattr(setup, c)._asdict().items()} for c in controllers}
     if meta:
         data["_meta"] = meta
+    _atomic_json(path, data)
+
+
+def _atomic_json(path, data: dict) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -92,11 +117,67 @@ def paper(default_gains: bool = True) -> Setup:
     Lives here, not in the model, because the model knows no gains files.
 
     Args:
-        default_gains: apply the shipped default gains (``ehss_jax/data/default_gains.json``,
-            obtained by :mod:`ehss_jax.experiments.gain_search`); False keeps the class defaults.
+        default_gains: apply the default gain set (``robust``, module docstring); False keeps
+            the class defaults.
     """
     setup = Setup()
     return apply_gains(setup, _shipped()) if default_gains else setup
 
 
 _shipped = default_gains  # paper()'s argument shadows the function's name
+
+
+# What of a tuning run's summary is the provenance of its gains (the rest is in its summary.json).
+PROVENANCE = ("procedure", "spec", "spec_hash", "seed", "method", "loss", "tuned", "budget_s", "max_evals",
+              "evaluations", "closed_loops_spent", "train_runs", "validation_runs", "loss_before", "loss_after",
+              "validation_before", "validation_after", "n_diverged_after", "substeps", "date", "ehss_jax", "jax")
+
+
+def merge_gains_files(paths, note: str = "", pick: str | None = None) -> dict:
+    """One gains file's content from several (e.g. one ``ehss tune`` output per controller).
+
+    Each file's ``_meta`` is kept, as the provenance of its controllers' gains, under
+    ``_meta.controllers.<name>`` (the fields in ``PROVENANCE`` where present).
+
+    Args:
+        pick: None: each controller may come from one file only. ``"validation"``: several
+            files may give a controller (e.g. one per tuning method); the one whose
+            ``_meta.validation_after`` is lowest is kept, and every candidate's is recorded.
+
+    Raises:
+        ParamError: a file that does not parse, two files that give a controller (without
+            ``pick``), or, with ``pick``, a candidate without ``_meta.validation_after``.
+    """
+    out: dict = {}
+    meta: dict = {"note": note, "sources": [str(p) for p in paths], "controllers": {}}
+    if pick is not None:
+        meta["picked_by"] = "lowest validation_after among the candidates"
+    scores: dict = {}
+    for path in paths:
+        data = json.loads(Path(path).read_text(encoding="utf-8")) if Path(path).is_file() else None
+        gains = read_gains_file(path)  # validates (and names a missing or broken file)
+        src = (data or {}).get("_meta", {})
+        for ctrl, fields in gains.items():
+            prov = {k: src[k] for k in PROVENANCE if k in src}
+            if pick is None:
+                if ctrl in out:
+                    raise ParamError(f"{path}: controller '{ctrl}' is already given by an earlier file")
+            else:
+                v = src.get("validation_after")
+                if not isinstance(v, (int, float)) or not math.isfinite(v):
+                    raise ParamError(f"{path}: no finite _meta.validation_after to pick '{ctrl}' by")
+                scores.setdefault(ctrl, {})[str(path)] = v
+                if ctrl in out and v >= meta["controllers"][ctrl]["validation_after"]:
+                    continue
+            out[ctrl] = fields
+            meta["controllers"][ctrl] = {**prov, "source": str(path)}
+    for ctrl, cands in scores.items():
+        meta["controllers"][ctrl]["candidates_validation_after"] = cands
+    out["_meta"] = meta
+    return out
+
+
+def write_gains_data(path, data: dict) -> None:
+    """Write a gains file's content atomically (temp file, then rename); it is validated first."""
+    parse_gains(data, source=str(path))
+    _atomic_json(path, data)

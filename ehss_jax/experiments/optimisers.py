@@ -84,6 +84,7 @@ class Problem:
     runs: int
     budget_s: float | None = None
     max_evals: float | None = None
+    starts: list = field(default_factory=list)  # further candidate starts (log gains) besides phi0
     on_checkpoint: object = None
     checkpoint_every_s: float | None = None
     checkpoint_every_evals: float | None = None
@@ -93,7 +94,10 @@ class Problem:
     best_f: float = math.inf
     best_phi: np.ndarray | None = None
     history: list = field(default_factory=list)
+    start_index: int = 0  # which candidate start the method began from (0: phi0)
+    start_losses: list = field(default_factory=list)
     t0: float = 0.0
+    _start_value: tuple | None = None
     _next_ck_s: float = 0.0
     _next_ck_e: float = 0.0
 
@@ -136,8 +140,10 @@ class Problem:
 
     def value(self, phi) -> float:
         """The training loss at ``phi`` (clipped to the box); one evaluation."""
-        self._charge(1.0)
         phi = self.clip(phi)
+        if self._start_value is not None and np.array_equal(phi, self._start_value[0]):
+            return self._start_value[1]  # the chosen start, already paid for (``run``)
+        self._charge(1.0)
         v = float(self.f(phi))
         self.evals += 1.0
         self.n_forward += 1
@@ -276,6 +282,12 @@ def run(method: str, problem: Problem, seed: int, settings: dict) -> str:
         raise ValueError(f"unknown method {method!r}; allowed: {', '.join(METHODS)}")
     problem.start()
     try:
+        if problem.starts:  # the best candidate start on the training batch, each one paid for
+            cands = [problem.clip(problem.phi0)] + [problem.clip(s) for s in problem.starts]
+            problem.start_losses = [problem.value(c) for c in cands]
+            problem.start_index = int(np.argmin(problem.start_losses))
+            problem.phi0 = cands[problem.start_index]
+            problem._start_value = (problem.phi0, problem.start_losses[problem.start_index])
         return RUNNERS[method](problem, np.random.default_rng(seed), settings)
     except Exhausted:
         return "budget spent"

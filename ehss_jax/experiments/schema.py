@@ -146,6 +146,8 @@ TUNE: dict[str, Key] = {
     "budget_s": Key(float, 0.0, 1e6, lo_open=True, doc="wall-time budget after compilation [s]"),
     "max_evals": Key(float, 1.0, 1e9, doc="training-batch evaluations (a gradient counts its forward passes)"),
     "corners": Key(bool, doc="train on the box's directed corners too"),
+    "validation_corners": Key(bool, doc="validate on the box's directed corners too"),
+    "starts": Key(list, doc="gains files or shipped sets whose gains are candidate starts"),
     "window_s": Key(float, 0.0, 1e4, lo_open=True, doc="shortest sensitivity window of method gradient [s]"),
 }
 

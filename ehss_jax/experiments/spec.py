@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..model.controllers import NAMES as CONTROLLER_NAMES
-from .gains import parse_gains, read_gains_file
+from .gains import GAIN_SETS, parse_gains, read_gains_file
 from ..model.params import GAINS_TYPES, SENSOR_PRESETS, ParamError, Scenario, check_setup, check_value, suggest
 from . import schema
 from .schema import FIELD_PATHS, MAX_ROWS, PARAM_GROUPS, RATIO_FIELD, Key, SpecError, check, check_table, unknown
@@ -377,9 +377,11 @@ def parse_spec(text: str, source: str = "spec", overrides: dict | None = None, b
     gains = {c: GAINS_TYPES[c]()._replace(**default_gains().get(c, {})) for c in CONTROLLER_NAMES}
     try:
         if "gains_file" in values:
-            path = Path(values["gains_file"])
-            if base_dir is not None and not path.is_absolute() and not path.exists():
-                path = base_dir / path
+            path = values["gains_file"]  # a shipped set's name, or a path
+            if path not in GAIN_SETS:
+                path = Path(path)
+                if base_dir is not None and not path.is_absolute() and not path.exists():
+                    path = base_dir / path
             for c, f in read_gains_file(path).items():
                 gains[c] = gains[c]._replace(**f)
         if "gains" in values:

@@ -6,7 +6,9 @@ controller plus a ``[tune]`` table: which gains to tune, their bounds, the loss,
 method and its budget. The procedure:
 
 1. Training batch: the spec's plant variations x scenarios (``spec.rows``); validation
-   batch: the same design with another seed (different plants and noise), held out.
+   batch: the same design with another seed (different plants and noise), held out. With
+   ``corners`` (``validation_corners``) the box's directed corners join the training
+   (validation) plants: a design meant for the whole box is judged at its extremes too.
 2. Parameters: the tuned gains in log space, ``gain = exp(phi)``, clipped to
    ``[log lo, log hi]`` (positive gains, bounds respected).
 3. Loss over the batch of per-run RMSE r_i [mm] (a diverged run counts as
@@ -20,7 +22,11 @@ method and its budget. The procedure:
    argument, so one compiled program serves every window); non-finite entries zeroed.
    Quantisation passes gradients straight through; |x2| and square roots are smooth or
    guarded in the model itself.
-5. The method (:mod:`.optimisers`) runs on a budgeted problem: wall time after
+5. Candidate starts (``starts``: gains files or shipped sets): each is evaluated once on
+   the training batch, charged to the budget, and the method begins from the best of
+   them and ``init``. A BSC design is also a w/FC start, through the nesting (w/FC with
+   BSC's k1, k2, k3 and its integral and adaptation gains at their lower bounds).
+6. The method (:mod:`.optimisers`) runs on a budgeted problem: wall time after
    compilation (``budget_s``) and/or training-batch evaluations (``max_evals``; a gradient
    counts :func:`nominal_grad_cost` of them). The result is the best training incumbent;
    the validation batch only measures it, every tenth of the budget and at the end.
@@ -81,6 +87,8 @@ class TuneConfig:
     max_evals: float | None = None
     window_s: float = 0.1
     corners: bool = False
+    validation_corners: bool = False  # the verdict covers the box's directed corners too
+    starts: list = field(default_factory=list)  # [(label, {gain: value})]: candidate starts besides init
 
 
 def tune_config(spec: Spec) -> TuneConfig:
@@ -108,7 +116,7 @@ def tune_config(spec: Spec) -> TuneConfig:
         raise SpecError("tune.gains: a gain is listed twice")
     cfg = TuneConfig(controller=ctrl, gains=list(names))
     for k, v in t.items():
-        if k not in ("gains", "init", "bounds"):
+        if k not in ("gains", "init", "bounds", "starts"):
             setattr(cfg, k, v)
     base = spec.gains[ctrl]
     for n, v in t.get("init", {}).items():
@@ -138,6 +146,8 @@ def tune_config(spec: Spec) -> TuneConfig:
     for n in t.get("bounds", {}):
         if n not in names:
             raise SpecError(f"tune.bounds.{n}: not a tuned gain ({', '.join(names)})")
+    for i, ref in enumerate(t.get("starts", [])):
+        cfg.starts.append((str(ref), _start_from(f"tune.starts[{i}]", ref, ctrl, base, cfg)))
     if cfg.method != "adam" and cfg.budget_s is None and cfg.max_evals is None:
         raise SpecError(f"tune.budget_s or tune.max_evals: method {cfg.method} needs a budget "
                         "(wall seconds after compilation, or training-batch evaluations)")
@@ -148,6 +158,47 @@ def tune_config(spec: Spec) -> TuneConfig:
         elif n_steps % cfg.checkpoint_every:
             raise SpecError(f"tune.checkpoint_every = {cfg.checkpoint_every} must divide the {n_steps} samples")
     return cfg
+
+
+# w/FC nests BSC (MODEL.md): with kI and the adaptation gains at zero and BSC's k1, k2, k3
+# (w/FC splits k2 and k3 into two summed parts), it is BSC plus the nominal friction
+# compensation. So a BSC design is a w/FC start: its gains, the adaptation at its lower bounds.
+_NESTED = {"wfc": "bsc"}
+
+
+def _start_from(where: str, ref, ctrl: str, base, cfg: TuneConfig) -> dict:
+    """The tuned gains of a candidate start given by a gains file or shipped set, clipped to the bounds."""
+    from ..model.params import ParamError
+    from .gains import read_gains_file
+
+    if not isinstance(ref, str):
+        raise SpecError(f"{where}: expected a gains file path or a shipped set name, got {ref!r}")
+    try:
+        given = read_gains_file(ref)
+    except ParamError as exc:
+        raise SpecError(f"{where}: {exc}") from None
+    if ctrl in given:
+        full = {**base._asdict(), **given[ctrl]}
+        vals = {n: float(full[n]) for n in cfg.gains}
+    elif _NESTED.get(ctrl) in given:
+        b = given[_NESTED[ctrl]]
+        fixed = base._asdict()
+        vals = {}
+        for n in cfg.gains:
+            if n == "k1":
+                vals[n] = b.get("k1", fixed["k1"])
+            elif n in ("k2s1", "k2s2", "k3s1", "k3s2"):
+                stem = n[:2]
+                other = stem + ("s2" if n.endswith("s1") else "s1")
+                total = b.get(stem, fixed[stem + "s1"] + fixed[stem + "s2"])
+                # both parts tuned: split evenly; one tuned: it takes what the fixed one leaves
+                vals[n] = total / 2 if other in cfg.gains else total - float(fixed[other])
+            else:
+                vals[n] = cfg.bounds[n][0]  # integral and adaptation: as small as the box allows
+    else:
+        raise SpecError(f"{where}: '{ref}' has no {ctrl} gains"
+                        + (f" (nor {_NESTED[ctrl]} gains, which {ctrl} nests)" if ctrl in _NESTED else ""))
+    return {n: float(np.clip(v, *cfg.bounds[n])) for n, v in vals.items()}
 
 
 def _divisor_near(n: int, target: float) -> int:
@@ -355,7 +406,7 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
     config = spec.config()._replace(checkpoint_every=cfg.checkpoint_every if cfg.mode == "reverse" else 0)
     dtype = np.float64 if spec.precision == "float64" else np.float32
     train = make_batch(spec, spec.seed, spec.n_samples, corners=cfg.corners)
-    val = make_batch(spec, spec.seed + 1_000_003, cfg.validation_n)
+    val = make_batch(spec, spec.seed + 1_000_003, cfg.validation_n, corners=cfg.validation_corners)
     n_train, n_val = len(train[1]), len(val[1])
     f_loss = make_loss(spec, cfg, spec.config())
     phi0 = np.log([cfg.init[n] for n in cfg.gains])
@@ -411,6 +462,7 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
         max_evals = cfg.steps * nominal_grad_cost(cfg) + 1
     problem = optimisers.Problem(
         f=f_train, fg=fg_train, lo=lo, hi=hi, phi0=phi0, grad_cost=nominal_grad_cost(cfg), runs=n_train,
+        starts=[np.log([g[n] for n in cfg.gains]) for _, g in cfg.starts],
         budget_s=budget_s, max_evals=max_evals, on_checkpoint=validate,
         checkpoint_every_s=budget_s / 10 if budget_s else None,
         checkpoint_every_evals=max_evals / 10 if max_evals else None)
@@ -422,6 +474,8 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
                                  if max_evals else "") if x))
     stopped = optimisers.run(cfg.method, problem, spec.seed, settings)
     wall = problem.elapsed
+    start_labels = ["init"] + [label for label, _ in cfg.starts]
+    started = {"start": start_labels[problem.start_index], "start_losses": dict(zip(start_labels, problem.start_losses))}
     if problem.best_phi is None or not np.isfinite(problem.best_f):
         problem.best_phi, problem.best_f = phi0, start_train["loss"]
     best_phi = problem.best_phi
@@ -445,7 +499,8 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
     best_step = next((r["step"] for r in history if r["train_loss"] == problem.best_f), 0)
     spent_loops = problem.evals * n_train + n_val * (len(validations) + 1)
     summary = {
-        "controller": cfg.controller, "tuned": cfg.gains, "loss": cfg.loss, "method": cfg.method,
+        "controller": cfg.controller, "spec": spec.name, "seed": spec.seed, "tuned": cfg.gains, "loss": cfg.loss,
+        "method": cfg.method,
         "mode": cfg.mode if gradient_based else None, "stopped": stopped,
         "budget_s": budget_s, "max_evals": max_evals,
         "loss_before": start_train["loss"], "loss_after": end_train["loss"],
@@ -459,7 +514,7 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
         "gains_after": tuned, "spec_hash": spec.hash, "ehss_jax": __version__, "jax": jax.__version__,
         "date": datetime.date.today().isoformat(), "train_runs": n_train, "validation_runs": n_val,
         "validations": [{k: v for k, v in r.items() if k != "phi"} for r in validations],
-        "n_diverged_after": end_train["n_diverged"], "substeps": spec.run_substeps,
+        "n_diverged_after": end_train["n_diverged"], "substeps": spec.run_substeps, **started,
         **({"accuracy": {k: v for k, v in check.items() if k != "probes"}} if check else {}),
     }
     log(f"  {cfg.method} stopped ({stopped}) after {wall:.1f} s: training {summary['loss_after']:.4g}, "
@@ -469,7 +524,9 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
     from .table import write_parquet
 
     write_gains_file(out_dir / "gains.json", Setup()._replace(**{cfg.controller: gains}), [cfg.controller],
-                     {"procedure": f"ehss tune {spec.name} --method {cfg.method}", **summary})
+                     {"procedure": f"ehss tune {spec.name} --method {cfg.method}"
+                      + (f" --budget-s {budget_s:g}" if budget_s else "")
+                      + (f" --max-evals {max_evals:g}" if max_evals else ""), **summary})
     write_parquet(pd.DataFrame(history), out_dir / "history.parquet",
                   {"kind": "tune_history", "spec": spec.text, **summary})
     atomic_write_bytes(out_dir / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())

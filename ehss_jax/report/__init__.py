@@ -214,19 +214,49 @@ def _maps_section(name: str, df: pd.DataFrame, ident: dict, out: Path) -> str:
     return '<h2 id="maps">Robustness maps</h2>' + "".join(html_parts)
 
 
-def _mc_section(name: str, df: pd.DataFrame, ident: dict, out: Path) -> str:
-    if not ident.get("distributions"):
-        return ""
-    spec_mm = float(ident.get("rmse_spec_mm", 0.05))
-    figs = [fig.cdf(df, f"{name}: RMSE distribution", f"cdf_{name}.png", out),
-            fig.yield_curve(df, spec_mm, f"{name}: yield against the RMSE threshold", f"yield_{name}.png", out)]
-    summary = []
+def _mc_summary(df: pd.DataFrame, spec_mm: float) -> list[dict]:
+    out = []
     for c, g in df.groupby("controller", sort=False):
         ok = g.loc[~g["diverged"], "rmse_mm"]
-        summary.append({"controller": LABELS[c], "runs": len(g), "median_rmse_mm": ok.median(),
-                        "p95_rmse_mm": ok.quantile(0.95), f"yield_at_{spec_mm:g}mm": (ok < spec_mm).sum() / len(g),
-                        "diverged": int(g["diverged"].sum())})
-    summary = pd.DataFrame(summary)
+        out.append({"controller": LABELS[c], "runs": len(g), "median_rmse_mm": ok.median(),
+                    "p95_rmse_mm": ok.quantile(0.95), f"yield_at_{spec_mm:g}mm": (ok < spec_mm).sum() / len(g),
+                    "diverged": int(g["diverged"].sum())})
+    return out
+
+
+def gain_set_of(df: pd.DataFrame) -> str | None:
+    """The shipped gain set (``robust``, ``nominal``) every row of a dataset ran with, if one.
+
+    Read from the rows' own gain columns (``pid.kp``, ...): the values the runs used, so a
+    float32 run's are the set's values rounded to float32."""
+    from ..experiments.gains import GAIN_SETS, shipped_gains
+
+    for name in GAIN_SETS:
+        ref = shipped_gains(name)
+        ok = True
+        for c, g in df.groupby("controller", sort=False):
+            for k, v in ref.get(c, {}).items():
+                col = f"{c}.{k}"
+                x = g[col].to_numpy() if col in g.columns else None
+                if x is None or not ((x == v) | (x == float(np.float32(v)))).all():
+                    ok = False
+                    break
+            if not ok or c not in ref:
+                ok = False
+                break
+        if ok and len(df):
+            return name
+    return None
+
+
+def _mc_section(path: Path, ident: dict, df: pd.DataFrame, out: Path) -> str:
+    if not ident.get("distributions"):
+        return ""
+    name, label = path.name, _label(path, ident)
+    spec_mm = float(ident.get("rmse_spec_mm", 0.05))
+    figs = [fig.cdf(df, f"{label}: RMSE distribution", f"cdf_{name}.png", out),
+            fig.yield_curve(df, spec_mm, f"{label}: yield against the RMSE threshold", f"yield_{name}.png", out)]
+    summary = pd.DataFrame(_mc_summary(df, spec_mm))
     varied = [p for p, _ in _varied(ident) if p in df.columns]
     keyed = df.assign(_key=df["rmse_mm"].fillna(np.inf))  # diverged runs are the worst
     worst = pd.concat([g.sort_values("_key", ascending=False, kind="stable").head(10)
@@ -235,10 +265,29 @@ def _mc_section(name: str, df: pd.DataFrame, ident: dict, out: Path) -> str:
     worst = worst[cols].copy()
     worst["controller"] = worst["controller"].map(LABELS)
     worst.to_parquet(out / f"worst_{name}.parquet", index=False)
-    return (f'<h2 id="mc-{_e(name)}">Monte Carlo: {_e(name)}</h2>'
-            f"<p>{len(df)} runs over {df['sample_id'].nunique()} plant variations.</p>"
+    gset = gain_set_of(df)
+    return (f'<h2 id="mc-{_e(name)}">Monte Carlo: {_e(label)}</h2>'
+            f"<p>{len(df)} runs over {df['sample_id'].nunique()} plant variations"
+            + (f", with the <b>{_e(gset)}</b> gain set" if gset else ", with gains of its own (see provenance)")
+            + ".</p>"
             + _table(summary, f"mc_summary_{name}") + "".join(_img(f, f) for f in figs)
             + "<h3>The ten worst variations per controller</h3>" + _table(worst, f"worst_{name}"))
+
+
+def _mc_compare_section(group: list, out: Path) -> str:
+    """Datasets of one Monte Carlo spec run with different gains: their CDFs on one figure."""
+    name = group[0][1]["name"]
+    spec_mm = float(group[0][1].get("rmse_spec_mm", 0.05))
+    labelled = {}
+    for path, ident, df in group:
+        label = gain_set_of(df) or path.name
+        labelled[label if label not in labelled else f"{label} ({path.name})"] = df
+    f = fig.cdf_compare(labelled, f"{name}: RMSE distribution, gain sets compared", f"cdf_compare_{name}.png", out)
+    rows = [{"gains": lab, **r} for lab, df in labelled.items() for r in _mc_summary(df, spec_mm)]
+    return (f'<h2 id="mc-compare-{_e(name)}">Monte Carlo {_e(name)}: gain sets compared</h2>'
+            f"<p>The same plants, scenarios and noise ({_e(', '.join(str(p) for p, _, _ in group))}), run with "
+            "each gain set. Solid: the first listed; dashed and dotted: the others. Diverged runs count as "
+            "beyond every threshold.</p>" + _table(pd.DataFrame(rows), f"mc_compare_{name}") + _img(f, f))
 
 
 def _sensitivity_section(name: str, df: pd.DataFrame, ident: dict, out: Path) -> str:
@@ -301,29 +350,37 @@ def _tune_section(tunes: list, out: Path) -> str:
     if not tunes:
         return ""
     parts = ['<h2 id="tuning">Tuning</h2>']
-    by_ctrl: dict = {}
+    by_problem: dict = {}  # one comparison per problem: the same spec (hash) and controller
     for path, s in tunes:
-        by_ctrl.setdefault(s["controller"], []).append((path, s))
-    for c, group in by_ctrl.items():
+        by_problem.setdefault((s["controller"], s.get("spec_hash")), []).append((path, s))
+    per_ctrl = {}
+    for (c, _), group in by_problem.items():
+        per_ctrl[c] = per_ctrl.get(c, 0) + 1
+    for (c, _), group in by_problem.items():
         methods = {s.get("method", "gradient") for _, s in group}
         if len(methods) > 1:  # a method comparison: validation against wall time, one line each
+            spec = group[0][1].get("spec")
+            tag = f"{c}" if per_ctrl[c] == 1 or not spec else f"{c}_{spec}"
             hists = {f"{s.get('method', 'gradient')} ({_fmt(s.get('validation_after'))})":
                      pd.read_parquet(p / "history.parquet") for p, s in group}
             f = fig.method_curves(hists, f"{LABELS[c]}: tuning methods, validation loss of the incumbent",
-                                  f"methods_{c}.png", out)
-            parts.append(f"<h3>{_e(LABELS[c])}: methods compared</h3><p>Each method's best training point, "
+                                  f"methods_{tag}.png", out)
+            parts.append(f"<h3>{_e(LABELS[c])}: methods compared" + (f" on {_e(spec)}" if spec else "")
+                         + "</h3><p>Each method's best training point, "
                          "validated on held-out plants as it ran (same problem and budget).</p>" + _img(f, f))
+    names = [p.name for p, _ in tunes]
     for path, s in tunes:
         hist = pd.read_parquet(path / "history.parquet")
         c = s["controller"]
-        f = fig.loss_curves(hist, f"{LABELS[c]}: {s.get('loss', '')} loss", f"loss_{c}_{path.name}.png", out)
+        key = path.name if names.count(path.name) == 1 else f"{path.parent.name}_{path.name}"
+        f = fig.loss_curves(hist, f"{LABELS[c]}: {s.get('loss', '')} loss", f"loss_{c}_{key}.png", out)
         g = pd.DataFrame({"gain": list(s["gains_after"]), "before": [s["gains_before"][k] for k in s["gains_after"]],
                           "after": list(s["gains_after"].values())})
         parts.append(f"<h3>{_e(LABELS[c])} ({_e(path.name)}, {_e(s.get('method', 'gradient'))})</h3><p>training loss {_fmt(s['loss_before'])} &rarr; "
                      f"{_fmt(s['loss_after'])}, validation {_fmt(s.get('validation_before'))} &rarr; "
                      f"{_fmt(s.get('validation_after'))} (best step {_e(s.get('best_step'))}), "
                      f"{_e(s.get('variations_spent'))} variations, {_fmt(s.get('wall_s'))} s.</p>"
-                     + _img(f, f) + _table(g, f"gains_{c}_{path.name}"))
+                     + _img(f, f) + _table(g, f"gains_{c}_{key}"))
     return "".join(parts)
 
 
@@ -379,14 +436,18 @@ def build_report(inputs, out_dir) -> Path:
     sweeps = [(p, info) for p, kind, info in classified if kind == "sweep"]
     tunes = [(p, info) for p, kind, info in classified if kind == "tune"]
     body = []
+    mc: dict[str, list] = {}
     for path, ident in sweeps:
         df = pd.read_parquet(path)
         name = ident["name"]
         if is_table(ident):
             body += [_table2_section(path, ident, df, out), _tracking_section(path, ident, df, out)]
         else:
+            if ident.get("distributions"):
+                mc.setdefault(name, []).append((path, ident, df))
             body += [_tracking_section(path, ident, df, out), _maps_section(name, df, ident, out),
-                     _mc_section(name, df, ident, out), _sensitivity_section(name, df, ident, out)]
+                     _mc_section(path, ident, df, out), _sensitivity_section(name, df, ident, out)]
+    body += [_mc_compare_section(g, out) for g in mc.values() if len(g) > 1]
     body += [_tune_section(tunes, out), _provenance(sweeps, tunes)]
     sections = [b for b in body if b]
     import re

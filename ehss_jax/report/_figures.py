@@ -122,6 +122,23 @@ def cdf(df: pd.DataFrame, title: str, name: str, out: Path) -> str:
     return _finish(fig, ax, title, out, name)
 
 
+def cdf_compare(datasets: dict, title: str, name: str, out: Path) -> str:
+    """Empirical RMSE CDFs per controller of several datasets ({label: df}), one line style each."""
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    styles = ["-", "--", ":", "-."]
+    for i, (label, df) in enumerate(datasets.items()):
+        for ctrl, g in df.groupby("controller", sort=False):
+            r = np.sort(g["rmse_mm"].to_numpy(float))
+            r = r[np.isfinite(r)]
+            if r.size:
+                ax.step(r, np.arange(1, r.size + 1) / len(g), where="post", color=COLORS.get(ctrl),
+                        ls=styles[i % len(styles)], label=f"{LABELS[ctrl]} ({label})")
+    ax.set_xscale("log")
+    ax.set_xlabel("RMSE [mm]")
+    ax.set_ylabel("share of variations with RMSE <= x")
+    return _finish(fig, ax, title, out, name)
+
+
 def yield_curve(df: pd.DataFrame, spec_mm: float, title: str, name: str, out: Path) -> str:
     """Yield (share of variations under an RMSE threshold) against the threshold."""
     fig, ax = plt.subplots(figsize=(6.5, 4))
