@@ -1,4 +1,5 @@
-"""The documented procedure that produced the shipped default gains, applied equally to every controller.
+"""The documented procedure behind the shipped "nominal" gain set (the defaults before the
+robust set), applied equally to every controller.
 
 Procedure (one seed, the same budget for each controller):
 
