@@ -35,7 +35,7 @@ def shipped_gains(name: str, meta: bool = False) -> dict:
     """A shipped gain set by name (``GAIN_SETS``), parsed; with ``meta``, its ``_meta`` instead."""
     if name not in GAIN_SETS:
         raise ParamError(f"unknown gain set '{name}'{suggest(name, GAIN_SETS)}; allowed: {', '.join(GAIN_SETS)}")
-    data = json.loads(resources.files("ehss_jax.data").joinpath(GAIN_SETS[name]).read_text())
+    data = _read_json(name)
     return data.get("_meta", {}) if meta else parse_gains(data, source=GAIN_SETS[name])
 
 
@@ -43,15 +43,21 @@ def read_gains_file(path) -> dict:
     """Parse a gains file, or a shipped set named in ``GAIN_SETS``, into ``{controller: {field: float}}`` (validated)."""
     if isinstance(path, str) and path in GAIN_SETS:
         return shipped_gains(path)
+    return parse_gains(_read_json(path), source=str(path))
+
+
+def _read_json(path) -> dict:
+    """A gains file's raw content, ``_meta`` included; a missing or broken file is a ParamError naming it."""
+    if isinstance(path, str) and path in GAIN_SETS:
+        return json.loads(resources.files("ehss_jax.data").joinpath(GAIN_SETS[path]).read_text())
     try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
+        return json.loads(Path(path).read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ParamError(f"gains file '{path}' does not exist") from None
     except (IsADirectoryError, UnicodeDecodeError):
         raise ParamError(f"gains file '{path}' is not a UTF-8 JSON file") from None
     except json.JSONDecodeError as exc:
         raise ParamError(f"gains file '{path}' is not valid JSON: {exc}") from None
-    return parse_gains(data, source=str(path))
 
 
 def parse_gains(data: dict, source: str = "gains") -> dict:
@@ -154,9 +160,9 @@ def merge_gains_files(paths, note: str = "", pick: str | None = None) -> dict:
         meta["picked_by"] = "lowest validation_after among the candidates"
     scores: dict = {}
     for path in paths:
-        data = json.loads(Path(path).read_text(encoding="utf-8")) if Path(path).is_file() else None
-        gains = read_gains_file(path)  # validates (and names a missing or broken file)
-        src = (data or {}).get("_meta", {})
+        data = _read_json(path)  # read once: the gains (validated) and their _meta
+        gains = parse_gains(data, source=str(path))
+        src = data.get("_meta", {}) if isinstance(data, dict) else {}
         for ctrl, fields in gains.items():
             prov = {k: src[k] for k in PROVENANCE if k in src}
             if pick is None:

@@ -231,25 +231,19 @@ def gain_set_of(df: pd.DataFrame) -> str | None:
     float32 run's are the set's values rounded to float32."""
     from ..experiments.gains import GAIN_SETS, shipped_gains
 
+    def ran_with(c, g, ref):
+        cols = [(f"{c}.{k}", v) for k, v in ref.get(c, {}).items()]
+        return bool(cols) and all(col in g.columns and ((g[col] == v) | (g[col] == float(np.float32(v)))).all()
+                                  for col, v in cols)
+
     for name in GAIN_SETS:
         ref = shipped_gains(name)
-        ok = True
-        for c, g in df.groupby("controller", sort=False):
-            for k, v in ref.get(c, {}).items():
-                col = f"{c}.{k}"
-                x = g[col].to_numpy() if col in g.columns else None
-                if x is None or not ((x == v) | (x == float(np.float32(v)))).all():
-                    ok = False
-                    break
-            if not ok or c not in ref:
-                ok = False
-                break
-        if ok and len(df):
+        if len(df) and all(ran_with(c, g, ref) for c, g in df.groupby("controller", sort=False)):
             return name
     return None
 
 
-def _mc_section(path: Path, ident: dict, df: pd.DataFrame, out: Path) -> str:
+def _mc_section(path: Path, ident: dict, df: pd.DataFrame, gset: str | None, out: Path) -> str:
     if not ident.get("distributions"):
         return ""
     name, label = path.name, _label(path, ident)
@@ -265,7 +259,6 @@ def _mc_section(path: Path, ident: dict, df: pd.DataFrame, out: Path) -> str:
     worst = worst[cols].copy()
     worst["controller"] = worst["controller"].map(LABELS)
     worst.to_parquet(out / f"worst_{name}.parquet", index=False)
-    gset = gain_set_of(df)
     return (f'<h2 id="mc-{_e(name)}">Monte Carlo: {_e(label)}</h2>'
             f"<p>{len(df)} runs over {df['sample_id'].nunique()} plant variations"
             + (f", with the <b>{_e(gset)}</b> gain set" if gset else ", with gains of its own (see provenance)")
@@ -279,13 +272,13 @@ def _mc_compare_section(group: list, out: Path) -> str:
     name = group[0][1]["name"]
     spec_mm = float(group[0][1].get("rmse_spec_mm", 0.05))
     labelled = {}
-    for path, ident, df in group:
-        label = gain_set_of(df) or path.name
+    for path, ident, df, gset in group:
+        label = gset or path.name
         labelled[label if label not in labelled else f"{label} ({path.name})"] = df
     f = fig.cdf_compare(labelled, f"{name}: RMSE distribution, gain sets compared", f"cdf_compare_{name}.png", out)
     rows = [{"gains": lab, **r} for lab, df in labelled.items() for r in _mc_summary(df, spec_mm)]
     return (f'<h2 id="mc-compare-{_e(name)}">Monte Carlo {_e(name)}: gain sets compared</h2>'
-            f"<p>The same plants, scenarios and noise ({_e(', '.join(str(p) for p, _, _ in group))}), run with "
+            f"<p>The same plants, scenarios and noise ({_e(', '.join(str(g[0]) for g in group))}), run with "
             "each gain set. Solid: the first listed; dashed and dotted: the others. Diverged runs count as "
             "beyond every threshold.</p>" + _table(pd.DataFrame(rows), f"mc_compare_{name}") + _img(f, f))
 
@@ -443,10 +436,11 @@ def build_report(inputs, out_dir) -> Path:
         if is_table(ident):
             body += [_table2_section(path, ident, df, out), _tracking_section(path, ident, df, out)]
         else:
+            gset = gain_set_of(df) if ident.get("distributions") else None
             if ident.get("distributions"):
-                mc.setdefault(name, []).append((path, ident, df))
+                mc.setdefault(name, []).append((path, ident, df, gset))
             body += [_tracking_section(path, ident, df, out), _maps_section(name, df, ident, out),
-                     _mc_section(path, ident, df, out), _sensitivity_section(name, df, ident, out)]
+                     _mc_section(path, ident, df, gset, out), _sensitivity_section(name, df, ident, out)]
     body += [_mc_compare_section(g, out) for g in mc.values() if len(g) > 1]
     body += [_tune_section(tunes, out), _provenance(sweeps, tunes)]
     sections = [b for b in body if b]

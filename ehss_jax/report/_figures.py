@@ -110,21 +110,13 @@ def _edges(v: np.ndarray, kind: str) -> np.ndarray:
 
 def cdf(df: pd.DataFrame, title: str, name: str, out: Path) -> str:
     """Empirical CDF of RMSE per controller (diverged runs count as beyond every threshold)."""
-    fig, ax = plt.subplots(figsize=(6.5, 4))
-    for ctrl, g in df.groupby("controller", sort=False):
-        r = np.sort(g["rmse_mm"].to_numpy(float))
-        r = r[np.isfinite(r)]
-        if r.size:
-            ax.step(r, np.arange(1, r.size + 1) / len(g), where="post", color=COLORS.get(ctrl), label=LABELS[ctrl])
-    ax.set_xscale("log")
-    ax.set_xlabel("RMSE [mm]")
-    ax.set_ylabel("share of variations with RMSE <= x")
-    return _finish(fig, ax, title, out, name)
+    return cdf_compare({None: df}, title, name, out, figsize=(6.5, 4))
 
 
-def cdf_compare(datasets: dict, title: str, name: str, out: Path) -> str:
-    """Empirical RMSE CDFs per controller of several datasets ({label: df}), one line style each."""
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+def cdf_compare(datasets: dict, title: str, name: str, out: Path, figsize=(7, 4.5)) -> str:
+    """Empirical RMSE CDFs per controller of several datasets ({label: df}), one line style each
+    (a label of None: the controller's name alone)."""
+    fig, ax = plt.subplots(figsize=figsize)
     styles = ["-", "--", ":", "-."]
     for i, (label, df) in enumerate(datasets.items()):
         for ctrl, g in df.groupby("controller", sort=False):
@@ -132,7 +124,7 @@ def cdf_compare(datasets: dict, title: str, name: str, out: Path) -> str:
             r = r[np.isfinite(r)]
             if r.size:
                 ax.step(r, np.arange(1, r.size + 1) / len(g), where="post", color=COLORS.get(ctrl),
-                        ls=styles[i % len(styles)], label=f"{LABELS[ctrl]} ({label})")
+                        ls=styles[i % len(styles)], label=LABELS[ctrl] if label is None else f"{LABELS[ctrl]} ({label})")
     ax.set_xscale("log")
     ax.set_xlabel("RMSE [mm]")
     ax.set_ylabel("share of variations with RMSE <= x")
