@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test table sweep sweep-nominal tune robust-gains bench bench-tune report clean
+.PHONY: install test table sweep sweep-nominal tune robust-gains worst bench bench-tune bench-worst report clean
 
 # The venv is rebuilt when pyproject.toml changes (the stamp is older than it).
 $(STAMP): pyproject.toml
@@ -47,6 +47,18 @@ tune: $(STAMP)
 	for c in pid bsc wfc; do $(BIN)/ehss tune sweeps/tune_$$c.toml --quiet || exit 1; done
 	$(BIN)/ehss table $(foreach g,$(TUNED),--gains $(g)) --out results/table2_tuned.parquet
 
+# Worst-case plant search over the default sweep's box: gradient ascent of each controller's
+# RMSE, starting from the Monte Carlo's worst rows and quasi-random plants, every found plant
+# re-simulated (results/worst/monte_carlo/; about 2.5 minutes here). Redone when the sweep changes.
+WORST := results/worst/monte_carlo/summary.json
+$(WORST): results/monte_carlo/_manifest.json
+	$(BIN)/ehss worst sweeps/monte_carlo.toml --dataset results/monte_carlo --out results/worst/monte_carlo
+
+results/monte_carlo/_manifest.json: | $(STAMP)
+	$(BIN)/ehss sweep sweeps/monte_carlo.toml --quiet
+
+worst: $(STAMP) $(WORST)
+
 # the robust-gains tuning runs, where make robust-gains has left them (the report then compares their methods)
 ROBUST_RUNS = $(patsubst %/summary.json,%,$(wildcard results/robust/robust_*/*/summary.json))
 
@@ -62,9 +74,11 @@ report: $(STAMP)
 	test -f results/tune/tune_wfc/gains.json || $(MAKE) tune
 	$(BIN)/ehss sweep sweeps/paper_table2.toml --quiet $(foreach g,$(TUNED),--gains $(g)) --out results/paper_table2_tuned
 	$(BIN)/ehss sweep sweeps/paper_table2.toml --quiet --gains nominal --out results/paper_table2_nominal
+	$(MAKE) worst
 	$(BIN)/ehss report results/paper_table2 results/paper_table2_nominal results/paper_table2_tuned \
 		results/monte_carlo results/monte_carlo_nominal results/robustness_map \
-		results/tune/tune_pid results/tune/tune_bsc results/tune/tune_wfc $(ROBUST_RUNS) --out results/report
+		results/tune/tune_pid results/tune/tune_bsc results/tune/tune_wfc $(ROBUST_RUNS) results/worst/monte_carlo \
+		--out results/report
 
 # Throughput against numpy and scipy, side by side (figures appended to benchmarks/RESULTS.md).
 bench: $(STAMP)
@@ -72,6 +86,10 @@ bench: $(STAMP)
 
 bench-tune: $(STAMP)
 	$(BIN)/python benchmarks/tune_compare.py
+
+# found against sampled worst cases, with each set of sensitivity windows (about 12 minutes)
+bench-worst: $(STAMP) results/monte_carlo/_manifest.json
+	$(BIN)/python benchmarks/worst_compare.py
 
 table: $(STAMP)
 	$(BIN)/ehss table --out results/table2.parquet

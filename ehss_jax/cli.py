@@ -98,6 +98,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", help="output directory (default results/tune/<name>/)")
     p.add_argument("--quiet", action="store_true", help="only the final summary")
 
+    p = sub.add_parser("worst", help="worst-case plant search: gradient ascent of each controller's RMSE over the "
+                                     "spec's uncertainty box, confirmed by re-simulation")
+    p.add_argument("spec", nargs="?", default=DEFAULT_SPEC, metavar="SPEC.toml",
+                   help=f"sweep specification whose box and scenarios are searched (default {DEFAULT_SPEC})")
+    p.add_argument("--controller", action="append", metavar="C",
+                   help="a controller of the spec (repeatable; default: all of them)")
+    p.add_argument("--dataset", metavar="DIR", help="the spec's sweep dataset: its worst rows are starts, and its "
+                   "worst RMSE is reported beside the found one")
+    p.add_argument("--starts", type=int, default=24, help="climbs per controller (default 24; half from --dataset)")
+    p.add_argument("--steps", type=int, default=10, help="ascent steps per climb (default 10)")
+    p.add_argument("--window-s", metavar="LIST", default="full,0.1",
+                   help="the gradients' sensitivity windows, comma-separated seconds or 'full' (the whole run); "
+                        "the starts take turns (default full,0.1)")
+    p.add_argument("--gains", metavar="FILE.json|robust|nominal", action="append", default=[],
+                   help="gains file or shipped set applied over the spec's gains (as for ehss sweep)")
+    p.add_argument("--precision", choices=("float32", "float64"), help="overrides the spec")
+    p.add_argument("--out", metavar="DIR", help="output directory (default results/worst/<name>/)")
+    p.add_argument("--quiet", action="store_true", help="only the JSON lines")
+
     p = sub.add_parser("report", help="HTML robustness report from sweep datasets and tuning results")
     p.add_argument("inputs", nargs="+", metavar="RESULTS_DIR", help="sweep dataset or tuning output directories")
     p.add_argument("--out", metavar="DIR", default="results/report", help="report folder (default results/report)")
@@ -388,6 +407,47 @@ def cmd_tune(args) -> int:
     return 0
 
 
+def cmd_worst(args) -> int:
+    from .experiments.spec import load_spec
+    from .experiments.worst import run_worst
+
+    check_flag("--starts", args.starts, CLI["starts"])
+    check_flag("--steps", args.steps, CLI["steps"])
+    windows = []
+    for item in str(args.window_s).split(","):
+        item = item.strip()
+        if item == "full":
+            windows.append(None)
+            continue
+        try:
+            v = float(item)
+        except ValueError:
+            raise UsageError(f"--window-s: {item!r} is neither 'full' nor a number of seconds") from None
+        windows.append(check_flag("--window-s", v, CLI["window_s"]))
+    spec = load_spec(args.spec, overrides={"precision": args.precision}, gains_files=args.gains)
+    if spec.tune is not None:
+        raise UsageError(f"{args.spec} is a tune spec (it has a [tune] table): give the sweep spec of its box")
+    ctrls = args.controller or list(spec.controllers)
+    for c in ctrls:
+        if c not in spec.controllers:
+            raise UsageError(f"--controller {c}: not a controller of {args.spec}; allowed: {', '.join(spec.controllers)}")
+    if len(set(ctrls)) != len(ctrls):
+        raise UsageError("--controller: a controller is given twice")
+    if spec.precision == "float64":
+        from ._platform import enable_x64
+
+        enable_x64()
+    from .experiments.worst import uncertain_box
+
+    uncertain_box(spec)  # a spec without uncertain parameters fails here, before anything runs
+    say = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr))
+    out = run_worst(spec, ctrls, dataset=args.dataset, n_starts=args.starts, steps=args.steps,
+                    windows_s=tuple(windows), out_dir=args.out, log=say, quiet=args.quiet)
+    for s in out:
+        print(json.dumps({k: _json_value(v) for k, v in s.items()}))
+    return 0
+
+
 def cmd_report(args) -> int:
     from .report import ReportError, build_report, classify
 
@@ -402,7 +462,7 @@ def cmd_report(args) -> int:
 
 
 COMMANDS = {"simulate": cmd_simulate, "table": cmd_table, "sweep": cmd_sweep, "tune": cmd_tune, "report": cmd_report,
-            "search-gains": cmd_search_gains, "merge-gains": cmd_merge_gains}
+            "search-gains": cmd_search_gains, "merge-gains": cmd_merge_gains, "worst": cmd_worst}
 
 
 def main(argv=None) -> int:

@@ -156,6 +156,9 @@ CLI: dict[str, Key] = {
     "record_every": Key(int, 1, doc="trajectory decimation of ehss simulate"),
     "n": Key(int, 2, doc="candidates per round of ehss search-gains"),
     "num_processes": Key(int, 1), "chunk_size": SPEC["chunk_size"],
+    "starts": Key(int, 1, 4096, doc="climbs of ehss worst per controller"),
+    "steps": Key(int, 0, 1000, doc="ascent steps of each climb of ehss worst"),
+    "window_s": Key(float, 0.0, 1e4, lo_open=True, doc="sensitivity window of ehss worst's gradients [s]"),
 }
 
 

@@ -32,7 +32,7 @@ class ReportError(ValueError):
 
 
 def classify(path: Path) -> tuple[str, dict]:
-    """('sweep', identity) or ('tune', summary); raises :class:`ReportError` otherwise."""
+    """('sweep', identity), ('tune', summary) or ('worst', summary); raises :class:`ReportError` otherwise."""
     path = Path(path)
     if not path.is_dir():
         raise ReportError(f"'{path}' is not a directory")
@@ -51,13 +51,19 @@ def classify(path: Path) -> tuple[str, dict]:
         if missing:
             raise ReportError(f"'{path}': schema mismatch, columns missing: {', '.join(missing)}")
         return "sweep", ident
+    if (path / "summary.json").is_file() and (path / "found.parquet").is_file():
+        summary = json.loads((path / "summary.json").read_text())
+        if summary.get("kind") != "worst_case" or "controllers" not in summary:
+            raise ReportError(f"'{path}': found.parquet without a worst-case summary.json")
+        return "worst", summary
     if (path / "summary.json").is_file() and (path / "history.parquet").is_file():
         summary = json.loads((path / "summary.json").read_text())
         for k in ("controller", "gains_before", "gains_after", "loss_before", "loss_after"):
             if k not in summary:
                 raise ReportError(f"'{path}': tuning summary lacks '{k}'")
         return "tune", summary
-    raise ReportError(f"'{path}' is neither a sweep dataset (_dataset.json) nor a tuning result (summary.json)")
+    raise ReportError(f"'{path}' is neither a sweep dataset (_dataset.json), a tuning result (summary.json and "
+                      "history.parquet) nor a worst-case search (summary.json and found.parquet)")
 
 
 # --- HTML helpers ------------------------------------------------------------------
@@ -377,6 +383,54 @@ def _tune_section(tunes: list, out: Path) -> str:
     return "".join(parts)
 
 
+def _worst_section(worsts: list, out: Path) -> str:
+    """Found against sampled worst cases, where the found plants sit in the box, their tracking."""
+    if not worsts:
+        return ""
+    from ..model.scenarios import DESCRIPTIONS
+
+    parts = ['<h2 id="worst-case">Worst case: climbed against sampled</h2>',
+             "<p>Projected gradient ascent of each controller's RMSE over the spec's uncertainty box "
+             "(<code>ehss worst</code>); every found plant is re-simulated on every scenario, and the "
+             "figures below are those re-simulations. Closed loops count a gradient at its measured price "
+             "in forward passes.</p>"]
+    for path, s in worsts:
+        key = path.name
+        rows = []
+        for c in s["controllers"]:
+            rows.append({"controller": LABELS.get(c["controller"], c["controller"]),
+                         "worst found RMSE [mm]": c.get("found_worst_rmse_mm"),
+                         "on scenario": c.get("found_worst_scenario"),
+                         "destabilising plants found": c.get("found_destabilising"),
+                         "worst sampled RMSE [mm]": c.get("sampled_worst_rmse_mm", math.nan),
+                         "sampled closed loops": c.get("sampled_closed_loops", math.nan),
+                         "closed loops spent": c.get("closed_loops_spent"),
+                         "share of the sample": c.get("spent_share_of_sample", math.nan),
+                         "starts (from dataset)": f"{c.get('starts')} ({c.get('starts_from_dataset')})"})
+        found = pd.read_parquet(path / "found.parquet")
+        f1 = fig.worst_bars(s["controllers"], f"{s.get('spec_name')}: worst RMSE per controller",
+                            f"worst_{key}.png", out)
+        f2 = fig.box_positions(found, s["box"], "found plants in the box (marker size: RMSE)", f"worst_box_{key}.png", out)
+        parts.append(f"<h3>{_e(s.get('spec_name'))} ({_e(path)})</h3><p>spec hash {_e(s.get('spec_hash'))}, "
+                     f"{_e(s.get('precision'))}, {_e(s.get('substeps'))} substeps"
+                     + (f", starts from dataset <code>{_e(s['dataset'])}</code>" if s.get("dataset") else "")
+                     + f", {_e(s.get('date'))}.</p>" + _table(pd.DataFrame(rows), f"worst_{key}")
+                     + _img(f1, f1) + _img(f2, f2))
+        tr_path = path / "trajectories.parquet"
+        if tr_path.is_file():
+            tr = pd.read_parquet(tr_path)
+            conf = pd.read_parquet(path / "confirmed.parquet")
+            for (c, start, sid), g in tr.groupby(["controller", "start", "scenario"], sort=False):
+                r = conf[(conf["controller"] == c) & (conf["start"] == start) & (conf["scenario"] == sid)]
+                rm = float(r["rmse_mm"].iloc[0]) if len(r) else math.nan
+                name = f"worst_track_{key}_{c}_{start}.png"
+                f = fig.tracking({c: {k: g[k].to_numpy() for k in ("t", "x1d", "y", "e")}}, name,
+                                 f"{LABELS.get(c, c)}: found plant {start}, {DESCRIPTIONS.get(sid, sid)} "
+                                 f"({sid}), RMSE {rm:.3g} mm", out)
+                parts.append(_img(f, f))
+    return "".join(parts)
+
+
 def _provenance(sweeps: list, tunes: list) -> str:
     import jax
     import pyarrow.parquet as pq
@@ -428,6 +482,7 @@ def build_report(inputs, out_dir) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     sweeps = [(p, info) for p, kind, info in classified if kind == "sweep"]
     tunes = [(p, info) for p, kind, info in classified if kind == "tune"]
+    worsts = [(p, info) for p, kind, info in classified if kind == "worst"]
     body = []
     mc: dict[str, list] = {}
     for path, ident in sweeps:
@@ -442,7 +497,7 @@ def build_report(inputs, out_dir) -> Path:
             body += [_tracking_section(path, ident, df, out), _maps_section(name, df, ident, out),
                      _mc_section(path, ident, df, gset, out), _sensitivity_section(name, df, ident, out)]
     body += [_mc_compare_section(g, out) for g in mc.values() if len(g) > 1]
-    body += [_tune_section(tunes, out), _provenance(sweeps, tunes)]
+    body += [_worst_section(worsts, out), _tune_section(tunes, out), _provenance(sweeps, tunes)]
     sections = [b for b in body if b]
     import re
 

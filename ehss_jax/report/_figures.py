@@ -189,3 +189,41 @@ def loss_curves(hist: pd.DataFrame, title: str, name: str, out: Path) -> str:
     ax.set_xlabel("step")
     ax.set_ylabel("loss [mm]")
     return _finish(fig, ax, title, out, name)
+
+
+def worst_bars(summaries: list, title: str, name: str, out: Path) -> str:
+    """Per controller: the worst RMSE of the climbs' starts, of the sample (if any) and found."""
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    x = np.arange(len(summaries))
+    bars = [("start_worst_rmse_mm", "worst start", 0.35), ("sampled_worst_rmse_mm", "worst sampled", 0.6),
+            ("found_worst_rmse_mm", "worst found (re-simulated)", 1.0)]
+    for i, (key, label, alpha) in enumerate(bars):
+        vals = [s.get(key) for s in summaries]
+        if any(v is not None for v in vals):
+            ax.bar(x + (i - 1) * 0.27, [np.nan if v is None else v for v in vals], width=0.27, alpha=alpha,
+                   color=[COLORS.get(s["controller"]) for s in summaries], edgecolor="k", label=label)
+    ax.set_xticks(x, [LABELS.get(s["controller"], s["controller"]) for s in summaries])
+    ax.set_ylabel("RMSE [mm]")
+    return _finish(fig, ax, title, out, name)
+
+
+def box_positions(found: pd.DataFrame, box: dict, title: str, name: str, out: Path) -> str:
+    """Where the found plants sit in the box: each parameter's position, 0 at its low end and 1 at
+    its high end (log scale for log-distributed parameters); one marker per climb, per controller."""
+    params = list(box)
+    fig, ax = plt.subplots(figsize=(max(6.5, 0.7 * len(params) + 2), 4))
+    ctrls = list(dict.fromkeys(found["controller"]))
+    for k, ctrl in enumerate(ctrls):
+        g = found[found["controller"] == ctrl]
+        top = g["worst_scenario_rmse_mm"].to_numpy(float)
+        size = 12 + 60 * np.nan_to_num(top / np.nanmax(top), nan=1.0) if np.isfinite(top).any() else 20
+        for j, p in enumerate(params):
+            lo, hi, scale = box[p]
+            v = g[p].to_numpy(float)
+            pos = np.log(v / lo) / np.log(hi / lo) if scale == "log" else (v - lo) / (hi - lo)
+            ax.scatter(np.full(len(v), j) + (k - (len(ctrls) - 1) / 2) * 0.22, pos, s=size, alpha=0.6,
+                       color=COLORS.get(ctrl), label=LABELS.get(ctrl, ctrl) if j == 0 else None)
+    ax.set_xticks(np.arange(len(params)), params, rotation=45, ha="right", fontsize=8)
+    ax.set_ylim(-0.05, 1.05)
+    ax.set_ylabel("position in the box (0 low end, 1 high end)")
+    return _finish(fig, ax, title, out, name)
