@@ -47,12 +47,15 @@ def main(argv=None):
         sys.exit(f"{args.dataset}: no dataset; run `make sweep` (or ehss sweep {args.spec}) first")
     df = pd.read_parquet(args.dataset, columns=["controller", "sample_id", "rmse_mm", "diverged"])
     n_scen = len(spec.scenarios)
+    corners = corner_worst(spec)
     lines = [f"\n## Worst-case search against sampling ({datetime.date.today().isoformat()}, "
              f"`python benchmarks/worst_compare.py`)\n",
              f"{args.spec}, {spec.precision}, dataset {args.dataset}; {args.starts} starts x {args.steps} steps; "
              f"JAX {jax.__version__} on {jax.devices()[0].platform} ({len(jax.devices())} devices). "
              "'equal-budget sample': the worst of the sample's first plants whose closed loops equal the "
-             "climb's. Found figures are re-simulations of the found plants on every scenario.\n",
+             "climb's. Found figures are re-simulations of the found plants on every scenario. "
+             "Directed corners (the box's stiff, least-damped, soft and soft-sticky corners on every scenario, "
+             "20 closed loops): worst RMSE " + ", ".join(f"{c} {v:.3f} mm" for c, v in corners.items()) + ".\n",
              "| controller | windows | starts from dataset | found worst [mm] | destabilising found | "
              "sampled worst [mm] | equal-budget sample worst [mm] | closed loops spent | share of sample |",
              "|---|---|---|---|---|---|---|---|---|"]
@@ -77,6 +80,35 @@ def main(argv=None):
     print(text)
     with open(args.out, "a") as f:
         f.write(text)
+
+
+def corner_worst(spec) -> dict:
+    """{controller: worst RMSE [mm] over the box's directed corners on every scenario} (a cheap baseline)."""
+    from ehss_jax.experiments import accuracy
+    from ehss_jax.experiments.worst import _run, templates
+
+    if spec.substeps == "auto":
+        spec = accuracy.resolved(spec, accuracy.choose_substeps(spec, log=None)["substeps"])
+    out = {}
+    for ctrl in spec.controllers:
+        temps = templates(spec, ctrl)
+        parts = []
+        for c in accuracy.directed_corners(spec).values():
+            for si, t in temps.items():
+                one = {k: np.asarray(v).copy() for k, v in t.items()}
+                for p, v in c.items():
+                    one[p] = np.array([v])
+                if "friction.Fs_ratio" in one:
+                    one["friction.Fs"] = one["friction.Fc"] * one["friction.Fs_ratio"]
+                parts.append(one)
+        cols = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        dt = np.float64 if spec.precision == "float64" else np.float32
+        m = _run(spec, ctrl, {k: v.astype(dt) for k, v in cols.items() if k not in
+                              ("variation_id", "sample_id", "scenario_index", "controller", "scenario", "map")},
+                 cols["sample_id"], cols["scenario_index"])
+        r = np.where(m["diverged"], np.inf, m["rmse_mm"])
+        out[ctrl] = float(np.max(r))
+    return out
 
 
 if __name__ == "__main__":
