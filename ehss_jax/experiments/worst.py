@@ -373,11 +373,13 @@ def run_worst(spec: Spec, controllers=None, dataset=None, n_starts: int = 24, st
         g0 = np.arange(0, n, len(windows_s))  # a group's shape: the compiled one
         grad_cost_measured = climb.measured_cost(u0[g0], scen[g0], sids[g0], spec.seed)
 
-        # confirmation: every found plant on every scenario, by the sweep's own program
+        # confirmation: every found plant on every scenario, by the sweep's own program; it
+        # records the trajectories too (a few MB), so the report's tracking needs no other run
         rep_u, rep_s = np.repeat(best_u, n_scen, axis=0), np.tile(np.arange(n_scen), n)
         rep_sid = np.repeat(sids, n_scen)
         cols = _columns(spec, ctrl, box, rep_u, rep_s, climb.temps, dtype)
-        m = _run(spec, ctrl, cols, rep_sid, rep_s)
+        m = _run(spec, ctrl, cols, rep_sid, rep_s, record_every=_divisor_near(spec.n_steps, RECORD_EVERY))
+        recorded = m.pop("trajectory")
         conf = pd.DataFrame({"controller": ctrl, "start": np.repeat(np.arange(n), n_scen), "sample_id": rep_sid,
                              "scenario_index": rep_s, "scenario": [spec.scenarios[s][0] for s in rep_s],
                              **{k: np.asarray(v) for k, v in m.items()},
@@ -414,15 +416,13 @@ def run_worst(spec: Spec, controllers=None, dataset=None, n_starts: int = 24, st
         fin = conf.assign(_k=np.where(conf["diverged"], np.inf, conf["rmse_mm"])) \
             .sort_values("_k", ascending=False, kind="stable").drop_duplicates("start").head(N_TRAJ)
         sel = fin.index.to_numpy()
-        tcols = {k: v[sel] for k, v in cols.items()}
-        tr = _run(spec, ctrl, tcols, rep_sid[sel], rep_s[sel], record_every=RECORD_EVERY)
-        for j, i in enumerate(sel):
-            traj = tr["trajectory"][j]
+        for i in sel:
+            traj = recorded[i]
             traj_rows.append(pd.DataFrame({"controller": ctrl, "start": int(conf["start"].iloc[i]),
                                            "scenario": conf["scenario"].iloc[i],
                                            **{f: traj[:, c] for c, f in enumerate(TRAJ_FIELDS)}}))
 
-        confirm_loops = len(conf) + len(sel)
+        confirm_loops = len(conf)
         spent = row_grads * grad_cost_measured + confirm_loops
         div_conf = conf[conf["diverged"]]
         fin_rmse = conf["rmse_mm"][~conf["diverged"]]
