@@ -222,3 +222,32 @@ def test_report_shows_found_against_the_box_and_the_tracking(one, tmp_path):
     assert {"worst_one0.png", "worst_box_one0.png"} <= set(figs)
     assert sum(f.startswith("worst_track_") for f in figs) == 3
     assert all((tmp_path / "rep" / f).stat().st_size > 1000 for f in figs)
+
+
+def test_found_plants_join_a_tuning_batch_on_every_scenario(one, tmp_path):
+    from ehss_jax.experiments.tune import make_batch, tune_config
+
+    _, _, found, _, out = one
+    text = THREE.replace('name = "worst_three"', 'name = "tune_three"') + f"""
+[tune]
+gains = ["kp"]
+method = "nelder-mead"
+max_evals = 5
+plants = ["{out}"]
+"""
+    spec = parse_spec(text)
+    cfg = tune_config(spec)
+    assert [p["plant.beta"] for p in cfg.plants] == found["plant.beta"].tolist()
+    setup, sids, cids, _ = make_batch(spec, spec.seed, spec.n_samples, plants=cfg.plants)
+    n_sampled = spec.n_samples * len(spec.scenarios)
+    beta = np.asarray(setup.params.plant.beta)[n_sampled:]
+    # each found plant on each scenario, after the sampled plants, with sample ids of their own
+    np.testing.assert_array_equal(beta, np.repeat(found["plant.beta"].to_numpy(), 2))
+    np.testing.assert_array_equal(cids[n_sampled:], np.tile([0, 1], len(found)))
+    assert set(sids[n_sampled:]) == set(range(spec.n_samples, spec.n_samples + len(found)))
+    # the other uncertain parameters keep the values of the scenario's first row (ONE varies beta only)
+    m = np.asarray(setup.params.plant.m)
+    np.testing.assert_array_equal(m[n_sampled:], np.tile(m[[0, spec.n_samples]], len(found)))
+    bad = text.replace(f'plants = ["{out}"]', f'plants = ["{tmp_path}"]')
+    with pytest.raises(SpecError, match=r"tune.plants\[0\]: .* is not an ehss worst output"):
+        tune_config(parse_spec(bad))

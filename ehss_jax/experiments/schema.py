@@ -148,6 +148,7 @@ TUNE: dict[str, Key] = {
     "corners": Key(bool, doc="train on the box's directed corners too"),
     "validation_corners": Key(bool, doc="validate on the box's directed corners too"),
     "starts": Key(list, doc="gains files or shipped sets whose gains are candidate starts"),
+    "plants": Key(list, doc="ehss worst output directories whose found plants train too (on every scenario)"),
     "window_s": Key(float, 0.0, 1e4, lo_open=True, doc="shortest sensitivity window of method gradient [s]"),
 }
 

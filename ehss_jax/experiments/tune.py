@@ -9,6 +9,8 @@ method and its budget. The procedure:
    batch: the same design with another seed (different plants and noise), held out. With
    ``corners`` (``validation_corners``) the box's directed corners join the training
    (validation) plants: a design meant for the whole box is judged at its extremes too.
+   With ``plants`` (``ehss worst`` output directories) the plants a worst-case search found
+   for this controller train too, on every scenario: one round of min-max design.
 2. Parameters: the tuned gains in log space, ``gain = exp(phi)``, clipped to
    ``[log lo, log hi]`` (positive gains, bounds respected).
 3. Loss over the batch of per-run RMSE r_i [mm] (a diverged run counts as
@@ -89,6 +91,7 @@ class TuneConfig:
     corners: bool = False
     validation_corners: bool = False  # the verdict covers the box's directed corners too
     starts: list = field(default_factory=list)  # [(label, {gain: value})]: candidate starts besides init
+    plants: list = field(default_factory=list)  # [{parameter path: value}]: extra training plants (ehss worst's)
 
 
 def tune_config(spec: Spec) -> TuneConfig:
@@ -116,7 +119,7 @@ def tune_config(spec: Spec) -> TuneConfig:
         raise SpecError("tune.gains: a gain is listed twice")
     cfg = TuneConfig(controller=ctrl, gains=list(names))
     for k, v in t.items():
-        if k not in ("gains", "init", "bounds", "starts"):
+        if k not in ("gains", "init", "bounds", "starts", "plants"):
             setattr(cfg, k, v)
     base = spec.gains[ctrl]
     for n, v in t.get("init", {}).items():
@@ -146,6 +149,8 @@ def tune_config(spec: Spec) -> TuneConfig:
     for n in t.get("bounds", {}):
         if n not in names:
             raise SpecError(f"tune.bounds.{n}: not a tuned gain ({', '.join(names)})")
+    for i, ref in enumerate(t.get("plants", [])):
+        cfg.plants += _found_plants(f"tune.plants[{i}]", ref, ctrl)
     for i, ref in enumerate(t.get("starts", [])):
         cfg.starts.append((str(ref), _start_from(f"tune.starts[{i}]", ref, ctrl, base, cfg)))
     if cfg.method != "adam" and cfg.budget_s is None and cfg.max_evals is None:
@@ -201,6 +206,30 @@ def _start_from(where: str, ref, ctrl: str, base, cfg: TuneConfig) -> dict:
     return {n: float(np.clip(v, *cfg.bounds[n])) for n, v in vals.items()}
 
 
+def _found_plants(where: str, ref, ctrl: str) -> list[dict]:
+    """The plants an ``ehss worst`` output found for ``ctrl`` ({parameter path: value} each)."""
+    import pandas as pd
+
+    if not isinstance(ref, str):
+        raise SpecError(f"{where}: expected the path of an ehss worst output directory, got {ref!r}")
+    d = Path(ref)
+    try:
+        summary = json.loads((d / "summary.json").read_text())
+        found = pd.read_parquet(d / "found.parquet")
+    except (OSError, ValueError):
+        raise SpecError(f"{where}: '{ref}' is not an ehss worst output (summary.json and found.parquet)") from None
+    from .schema import FIELD_PATHS
+
+    paths = list(summary.get("box", {}))
+    bad = [p for p in paths if p not in FIELD_PATHS]
+    if bad:
+        raise SpecError(f"{where}: '{ref}' varies {', '.join(bad)}, not parameter paths")
+    found = found[found["controller"] == ctrl]
+    if found.empty:
+        raise SpecError(f"{where}: '{ref}' found no {ctrl} plants")
+    return [{p: float(r[p]) for p in paths} for _, r in found.iterrows()]
+
+
 def _divisor_near(n: int, target: float) -> int:
     divs = [d for d in range(1, n + 1) if n % d == 0]
     return min(divs, key=lambda d: abs(d - target))
@@ -226,7 +255,7 @@ def load_tune(path, overrides: dict | None = None) -> tuple[Spec, TuneConfig]:
 ID_KEYS = ("variation_id", "sample_id", "scenario_index", "controller", "scenario", "map")
 
 
-def make_batch(spec: Spec, seed: int, n_samples: int, corners: bool = False):
+def make_batch(spec: Spec, seed: int, n_samples: int, corners: bool = False, plants=()):
     """(setup pytree batched over rows, sample ids, scenario ids, seed) for every plant x scenario.
 
     With ``corners``, the directed corners of the spec's box (:func:`accuracy.directed_corners`:
@@ -234,17 +263,18 @@ def make_batch(spec: Spec, seed: int, n_samples: int, corners: bool = False):
     with sample ids after the sampled ones (their own noise). A sample of a few dozen plants
     rarely reaches the box's softest corner, where aggressive gains lose stability first;
     a design tuned without it can look best on its training plants and fail on held-out
-    ones (benchmarks/RESULTS.md, issue 12).
+    ones (benchmarks/RESULTS.md, issue 12). ``plants`` ({parameter path: value} each, e.g. the
+    plants ``ehss worst`` found) join the same way, after the corners.
     """
     import dataclasses
 
     s = dataclasses.replace(spec, seed=seed, n_samples=n_samples if spec.dists else 1)
     cols = rows(s, 0, s.rows_per_controller)
-    if corners:
+    if corners or plants:
         from .accuracy import directed_corners
         from .schema import RATIO_FIELD
 
-        over = list(directed_corners(s).values())
+        over = (list(directed_corners(s).values()) if corners else []) + list(plants)
         n_scen, n_plants = len(s.scenarios), s.n_plants
         parts = [cols]
         for j, c in enumerate(over):
@@ -253,7 +283,7 @@ def make_batch(spec: Spec, seed: int, n_samples: int, corners: bool = False):
                 one = {k: v[r:r + 1].copy() for k, v in cols.items()}
                 for p, v in c.items():
                     one[p] = np.array([v])
-                if RATIO_FIELD in one:
+                if RATIO_FIELD in one or RATIO_FIELD in c:  # Fs follows Fc and the ratio
                     one["friction.Fs"] = one["friction.Fc"] * one[RATIO_FIELD]
                 one["sample_id"] = np.array([s.n_samples * s.n_grid + j])
                 parts.append(one)
@@ -405,7 +435,7 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
     gradient_based = cfg.method in ("gradient", "adam")
     config = spec.config()._replace(checkpoint_every=cfg.checkpoint_every if cfg.mode == "reverse" else 0)
     dtype = np.float64 if spec.precision == "float64" else np.float32
-    train = make_batch(spec, spec.seed, spec.n_samples, corners=cfg.corners)
+    train = make_batch(spec, spec.seed, spec.n_samples, corners=cfg.corners, plants=cfg.plants)
     val = make_batch(spec, spec.seed + 1_000_003, cfg.validation_n, corners=cfg.validation_corners)
     n_train, n_val = len(train[1]), len(val[1])
     f_loss = make_loss(spec, cfg, spec.config())

@@ -84,9 +84,11 @@ class Box:
         for j, p in enumerate(self.paths):
             lo, hi = float(self.lo[j]), float(self.hi[j])
             if self.log[j]:
-                out[p] = lo * xp.exp(u[:, j] * math.log(hi / lo))
+                v = lo * xp.exp(u[:, j] * math.log(hi / lo))
             else:
-                out[p] = lo + u[:, j] * (hi - lo)
+                v = lo + u[:, j] * (hi - lo)
+            # exp rounds the ends a few ulps outside the box; the traced path keeps its gradient there
+            out[p] = np.clip(v, lo, hi) if xp is np else v
         return out
 
     def unit(self, cols: dict) -> np.ndarray:
