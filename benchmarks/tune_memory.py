@@ -15,7 +15,7 @@ import time
 import jax
 import jax.numpy as jnp
 
-from ehss_jax.experiments.tune import _divisor_near, _memory, load_tune, make_batch, make_loss
+from ehss_jax.experiments.tune import divisor_near, _memory, load_tune, make_batch, make_loss
 
 
 def main(argv=None):
@@ -38,7 +38,7 @@ def main(argv=None):
             "forward-mode gradient (jacfwd)": (spec.config(), lambda L: jax.jacfwd(lambda p: L(p, batch)[0])),
             "reverse-mode gradient, plain scan": (spec.config(), lambda L: jax.grad(lambda p: L(p, batch)[0])),
             "reverse-mode gradient, checkpointed scan": (
-                spec.config()._replace(checkpoint_every=_divisor_near(n, math.sqrt(n))),
+                spec.config()._replace(checkpoint_every=divisor_near(n, math.sqrt(n))),
                 lambda L: jax.grad(lambda p: L(p, batch)[0])),
         }
         for name, (conf, build) in variants.items():

@@ -85,7 +85,8 @@ def main(argv=None):
 def corner_worst(spec) -> dict:
     """{controller: worst RMSE [mm] over the box's directed corners on every scenario} (a cheap baseline)."""
     from ehss_jax.experiments import accuracy
-    from ehss_jax.experiments.worst import _run, templates
+    from ehss_jax.experiments.tune import ID_KEYS
+    from ehss_jax.experiments.worst import _run, _with_ratio, templates
 
     if spec.substeps == "auto":
         spec = accuracy.resolved(spec, accuracy.choose_substeps(spec, log=None)["substeps"])
@@ -98,13 +99,10 @@ def corner_worst(spec) -> dict:
                 one = {k: np.asarray(v).copy() for k, v in t.items()}
                 for p, v in c.items():
                     one[p] = np.array([v])
-                if "friction.Fs_ratio" in one:
-                    one["friction.Fs"] = one["friction.Fc"] * one["friction.Fs_ratio"]
-                parts.append(one)
+                parts.append(_with_ratio(one))
         cols = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         dt = np.float64 if spec.precision == "float64" else np.float32
-        m = _run(spec, ctrl, {k: v.astype(dt) for k, v in cols.items() if k not in
-                              ("variation_id", "sample_id", "scenario_index", "controller", "scenario", "map")},
+        m = _run(spec, ctrl, {k: v.astype(dt) for k, v in cols.items() if k not in ID_KEYS},
                  cols["sample_id"], cols["scenario_index"])
         r = np.where(m["diverged"], np.inf, m["rmse_mm"])
         out[ctrl] = float(np.max(r))

@@ -159,7 +159,7 @@ def tune_config(spec: Spec) -> TuneConfig:
     n_steps = spec.n_steps
     if cfg.mode == "reverse":
         if cfg.checkpoint_every == 0:
-            cfg.checkpoint_every = _divisor_near(n_steps, math.sqrt(n_steps))
+            cfg.checkpoint_every = divisor_near(n_steps, math.sqrt(n_steps))
         elif n_steps % cfg.checkpoint_every:
             raise SpecError(f"tune.checkpoint_every = {cfg.checkpoint_every} must divide the {n_steps} samples")
     return cfg
@@ -230,7 +230,8 @@ def _found_plants(where: str, ref, ctrl: str) -> list[dict]:
     return [{p: float(r[p]) for p in paths} for _, r in found.iterrows()]
 
 
-def _divisor_near(n: int, target: float) -> int:
+def divisor_near(n: int, target: float) -> int:
+    """The divisor of n closest to target (checkpoint segments and recording strides must divide the run)."""
     divs = [d for d in range(1, n + 1) if n % d == 0]
     return min(divs, key=lambda d: abs(d - target))
 

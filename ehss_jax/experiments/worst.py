@@ -42,7 +42,6 @@ climb sees a fixed noise draw and its final metric is reproducible.
 
 from __future__ import annotations
 
-import dataclasses
 import datetime
 import json
 import math
@@ -60,10 +59,10 @@ from .accuracy import box as spec_box
 from .sampling import unit_design
 from .schema import RATIO_FIELD, SpecError
 from .spec import Spec
+from .tune import divisor_near
 from .variations import column_names, rows, setup_from_columns
 
 GRAD_COST = 4.0
-ID_KEYS = ("variation_id", "sample_id", "scenario_index", "controller", "scenario", "map")
 LOG_KINDS = ("loguniform", "lognormal", "logspace")
 RECORD_EVERY = 10  # trajectory decimation of the confirmed worst rows (10 ms at 1 kHz)
 
@@ -139,12 +138,15 @@ def templates(spec: Spec, controller: str) -> dict:
     return out
 
 
-def _columns(spec: Spec, controller: str, box: Box, u, scen: np.ndarray, temps: dict, dtype):
+def _template_columns(temps: dict, names, scen: np.ndarray, dtype) -> dict:
+    """The columns ``names`` of rows on scenarios ``scen`` (n,), from the scenarios' template rows."""
+    return {k: np.concatenate([temps[int(s)][k] for s in scen]).astype(dtype) for k in names}
+
+
+def _columns(spec: Spec, box: Box, u, scen: np.ndarray, temps: dict, dtype):
     """Parameter columns of rows at unit points u (n, d) on scenarios ``scen`` (n,)."""
-    names = column_names(spec)
-    cols = {k: np.concatenate([temps[int(s)][k] for s in scen]).astype(dtype) for k in names}
-    vals = box.values(u)
-    cols = {**cols, **{p: (v.astype(dtype) if isinstance(v, np.ndarray) else v) for p, v in vals.items()}}
+    cols = _template_columns(temps, column_names(spec), scen, dtype)
+    cols.update({p: v.astype(dtype) for p, v in box.values(u).items()})
     return _with_ratio(cols)
 
 
@@ -155,7 +157,7 @@ class Climb:
         self.spec, self.ctrl, self.box = spec, controller, box
         self.dtype = np.float64 if spec.precision == "float64" else np.float32
         n_steps = spec.n_steps
-        ck = _divisor_near(n_steps, math.sqrt(n_steps))
+        ck = divisor_near(n_steps, math.sqrt(n_steps))
         self.config = spec.config()._replace(checkpoint_every=ck)
         self.temps = templates(spec, controller)
 
@@ -183,8 +185,7 @@ class Climb:
 
     def scenario_columns(self, scen: np.ndarray) -> dict:
         names = [k for k in column_names(self.spec) if k not in self.box.paths]
-        return {k: jnp.asarray(np.concatenate([self.temps[int(s)][k] for s in scen]).astype(self.dtype))
-                for k in names}
+        return {k: jnp.asarray(v) for k, v in _template_columns(self.temps, names, scen, self.dtype).items()}
 
     def value_and_grad(self, u, scen_cols, sids, cids, seed, window: int):
         m, g = self._vg(jnp.asarray(u, self.dtype), scen_cols, sids, cids, seed, jnp.int32(window))
@@ -200,10 +201,6 @@ class Climb:
         t = time.perf_counter(); jax.block_until_ready(self._fwd(*args)); tf = time.perf_counter() - t
         t = time.perf_counter(); jax.block_until_ready(self._vg(*args, w)); tg = time.perf_counter() - t
         return tg / max(tf, 1e-9)
-
-
-def _divisor_near(n: int, target: float) -> int:
-    return min((d for d in range(1, n + 1) if n % d == 0), key=lambda d: abs(d - target))
 
 
 def ascend(climb: Climb, u0: np.ndarray, scen: np.ndarray, sids: np.ndarray, seed: int, steps: int,
@@ -379,8 +376,8 @@ def run_worst(spec: Spec, controllers=None, dataset=None, n_starts: int = 24, st
         # records the trajectories too (a few MB), so the report's tracking needs no other run
         rep_u, rep_s = np.repeat(best_u, n_scen, axis=0), np.tile(np.arange(n_scen), n)
         rep_sid = np.repeat(sids, n_scen)
-        cols = _columns(spec, ctrl, box, rep_u, rep_s, climb.temps, dtype)
-        m = _run(spec, ctrl, cols, rep_sid, rep_s, record_every=_divisor_near(spec.n_steps, RECORD_EVERY))
+        cols = _columns(spec, box, rep_u, rep_s, climb.temps, dtype)
+        m = _run(spec, ctrl, cols, rep_sid, rep_s, record_every=divisor_near(spec.n_steps, RECORD_EVERY))
         recorded = m.pop("trajectory")
         conf = pd.DataFrame({"controller": ctrl, "start": np.repeat(np.arange(n), n_scen), "sample_id": rep_sid,
                              "scenario_index": rep_s, "scenario": [spec.scenarios[s][0] for s in rep_s],
@@ -390,9 +387,10 @@ def run_worst(spec: Spec, controllers=None, dataset=None, n_starts: int = 24, st
                                 ["friction.Fs"] if RATIO_FIELD in box.paths else []))}})
         confirmed_rows.append(conf)
         here = conf[conf["scenario_index"].to_numpy() == np.repeat(scen, n_scen)].set_index("start").reindex(range(n))
-        worst_of = conf.assign(_k=np.where(conf["diverged"], np.inf, conf["rmse_mm"])) \
-            .sort_values("_k", ascending=False, kind="stable").drop_duplicates("start").set_index("start") \
-            .reindex(range(n))
+        # each found plant's worst row (a diverged row is the worst), worst plants first
+        ranked = conf.assign(_k=np.where(conf["diverged"], np.inf, conf["rmse_mm"])) \
+            .sort_values("_k", ascending=False, kind="stable").drop_duplicates("start")
+        worst_of = ranked.set_index("start").reindex(range(n))
         start_vals, found_vals = box.values(u0), box.values(best_u)
         fr = pd.DataFrame({
             "controller": ctrl, "start": np.arange(n), "start_kind": kinds, "sample_id": sids,
@@ -415,9 +413,7 @@ def run_worst(spec: Spec, controllers=None, dataset=None, n_starts: int = 24, st
         path_rows.append(pth.assign(controller=ctrl, **{p: v for p, v in vals.items()}))
 
         # the tracking of the worst found rows (distinct plants), for the report
-        fin = conf.assign(_k=np.where(conf["diverged"], np.inf, conf["rmse_mm"])) \
-            .sort_values("_k", ascending=False, kind="stable").drop_duplicates("start").head(N_TRAJ)
-        sel = fin.index.to_numpy()
+        sel = ranked.head(N_TRAJ).index.to_numpy()
         for i in sel:
             traj = recorded[i]
             traj_rows.append(pd.DataFrame({"controller": ctrl, "start": int(conf["start"].iloc[i]),
