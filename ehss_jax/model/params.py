@@ -483,13 +483,44 @@ def replace_path(tree, path: str, value):
     return tree._replace(**{head: value})
 
 
+def expand_set_files(assignments: typing.Iterable[str]) -> list[str]:
+    """``--set`` items with every ``@FILE.json`` replaced by the file's assignments, in place.
+
+    The file is JSON with a ``"set"`` object ``{"GROUP.FIELD": value}`` (what ``ehss identify``
+    writes as identified.json) or is itself such an object. Later items override earlier ones.
+    """
+    import json
+    from pathlib import Path
+
+    out = []
+    for item in assignments:
+        if not item.strip().startswith("@"):
+            out.append(item)
+            continue
+        path = item.strip()[1:]
+        try:
+            data = json.loads(Path(path).read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise ParamError(f"--set @{path}: the file does not exist") from None
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ParamError(f"--set @{path}: not a readable JSON file ({exc})") from None
+        values = data.get("set", data) if isinstance(data, dict) else None
+        if not isinstance(values, dict) or not all(isinstance(v, int | float) and not isinstance(v, bool)
+                                                    for v in values.values()):
+            raise ParamError(f"--set @{path}: expected a JSON object of GROUP.FIELD: number, or one under \"set\"")
+        out += [f"{k}={v!r}" for k, v in values.items()]
+    return out
+
+
 def apply_overrides(setup: Setup, assignments: typing.Iterable[str]) -> Setup:
     """Apply ``GROUP.FIELD=VALUE`` strings (the CLI's ``--set``) and validate the result.
+
+    An item ``@FILE.json`` stands for the assignments in that file (:func:`expand_set_files`).
 
     Raises:
         ParamError: unknown field (with a did-you-mean hint), non-numeric or out-of-range value.
     """
-    for item in assignments:
+    for item in expand_set_files(assignments):
         path, eq, text = item.partition("=")
         path = path.strip()
         if not eq or not path:
