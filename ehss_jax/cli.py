@@ -18,6 +18,9 @@ from .model.scenarios import SCENARIOS
 from .experiments.schema import CLI, METHODS, SPEC, SpecError, check_flag
 
 EXIT_USAGE = 2
+# the identifier's default set, written here so that --help needs no JAX import (a test keeps them equal)
+IDENTIFY_DEFAULT = ("plant.beta", "plant.m", "plant.Ct", "plant.B", "friction.Fc", "friction.Fs", "friction.vs",
+                    "friction.sigma0")
 DEFAULT_SPEC = "sweeps/monte_carlo.toml"
 
 
@@ -117,6 +120,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", help="output directory (default results/worst/<name>/)")
     p.add_argument("--quiet", action="store_true", help="only the JSON lines")
 
+    p = sub.add_parser("identify", help="identify plant and friction parameters from a rig's log (multiple "
+                                        "shooting, Levenberg-Marquardt), with standard errors")
+    p.add_argument("data", metavar="LOG.parquet|LOG.csv",
+                   help="columns t [s], u [V] (applied command), y [m]; optional P1, P2 [Pa]")
+    p.add_argument("--params", metavar="LIST", default=None,
+                   help="comma-separated --set paths to identify (default: " + ",".join(IDENTIFY_DEFAULT) + ")")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="GROUP.FIELD=VALUE",
+                   help="known values (and first guesses of the identified ones); @FILE.json reads a file's \"set\"")
+    p.add_argument("--window-s", type=_number("--window-s"), default=0.05,
+                   help="multiple-shooting window [s] (default 0.05)")
+    p.add_argument("--substeps", type=int, default=4, help="plant substeps per log sample (default 4)")
+    p.add_argument("--max-rel-se", type=_number("--max-rel-se"), default=0.1,
+                   help="a parameter whose relative standard error exceeds this is reported as not identified "
+                        "(default 0.1)")
+    p.add_argument("--out", metavar="DIR", help="output directory (default results/identify/<log name>/)")
+    p.add_argument("--quiet", action="store_true", help="only the JSON line")
+
+    p = sub.add_parser("synth-log", help="a synthetic rig log (chirp, steps and dither in closed loop) from a "
+                                         "given truth, to test an identification or an excitation")
+    p.add_argument("--out", metavar="LOG.parquet|LOG.csv", required=True)
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="GROUP.FIELD=VALUE",
+                   help="the truth: overrides of the nominal plant (repeatable; @FILE.json reads a file)")
+    p.add_argument("--sensors", choices=sorted(SENSOR_PRESETS), default="bench", help="sensor preset (default bench)")
+    p.add_argument("--duration", type=_number("--duration"), default=10.0, help="log length [s] (default 10)")
+    p.add_argument("--rate", type=_number("--rate"), default=1000.0, help="sample rate [Hz] (default 1000)")
+    p.add_argument("--substeps", type=int, default=10, help="truth plant substeps per sample (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="noise and dither seed (default 0)")
+    p.add_argument("--no-pressure", action="store_true", help="leave the pressure columns out")
+
     p = sub.add_parser("report", help="HTML robustness report from sweep datasets and tuning results")
     p.add_argument("inputs", nargs="+", metavar="RESULTS_DIR", help="sweep dataset or tuning output directories")
     p.add_argument("--out", metavar="DIR", default="results/report", help="report folder (default results/report)")
@@ -140,8 +172,9 @@ def build_parser() -> argparse.ArgumentParser:
 def _setup_from(args, scenario: str | None = None):
     """Nominal set, then the gains file, sensor preset and scenario, then ``--set`` overrides."""
     from .experiments.gains import apply_gains, default_gains, paper, read_gains_file
-    from .model.params import apply_overrides
+    from .model.params import apply_overrides, expand_set_files
 
+    args.sets = expand_set_files(args.sets)  # @FILE.json items become their assignments
     setup = paper(default_gains=False)
     setup = apply_gains(setup, default_gains())
     for path in args.gains:
@@ -448,6 +481,67 @@ def cmd_worst(args) -> int:
     return 0
 
 
+def cmd_identify(args) -> int:
+    from pathlib import Path
+
+    from .experiments.gains import paper
+    from .experiments.identify import run_identify
+    from .model.params import apply_overrides, expand_set_files
+
+    sets = expand_set_files(args.sets)
+    setup = apply_overrides(paper(), sets)
+    names = IDENTIFY_DEFAULT if args.params is None else tuple(args.params.split(","))
+    out = args.out or str(Path("results") / "identify" / Path(args.data).stem)
+    say = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr))
+    res = run_identify(args.data, setup, names, out_dir=out, sets=sets, window_s=args.window_s,
+                       substeps=args.substeps, max_rel_se=args.max_rel_se, log_fn=say)
+    if not args.quiet:
+        print(f"{'parameter':18s} {'value':>12s} {'std error':>11s} {'rel':>8s}", file=sys.stderr)
+        for n, q in res["params"].items():
+            tag = "" if q["identified"] else "   not identified"
+            print(f"{n:18s} {q['value']:12.5g} {q['se']:11.3g} {q['rel_se']:8.2%}{tag}", file=sys.stderr)
+        for w in res["weak_directions"]:
+            print(f"weak direction (rel. std error {w['rel_se']:.3g}): "
+                  + ", ".join(f"{k} {v:+.2f}" for k, v in w["loadings"].items()), file=sys.stderr)
+        print(f"wrote {out}/identified.json, fit.parquet, identified_sweep.toml, identified_tune_*.toml",
+              file=sys.stderr)
+    line = {"out": out, "identified": {n: q["value"] for n, q in res["params"].items() if q["identified"]},
+            "rel_se": {n: q["rel_se"] for n, q in res["params"].items()}, "unidentified": res["unidentified"],
+            "rmse_y_um": res["fit"]["rmse_y_m"] * 1e6, "converged": res["fit"]["converged"],
+            "seconds": res["fit"]["seconds"]}
+    print(json.dumps({k: _json_value(v) for k, v in line.items()}))
+    return 0
+
+
+def cmd_synth_log(args) -> int:
+    from .experiments.gains import paper
+    from .experiments.identify import Excitation, synth_log
+    from .experiments.rig_log import write_log
+    from .model.params import apply_overrides, expand_set_files
+    from ._platform import enable_x64
+
+    enable_x64()
+    if not str(args.out).lower().endswith((".parquet", ".csv")):
+        raise UsageError(f"--out '{args.out}': the log is written as .parquet or .csv")
+    if not (isinstance(args.substeps, int) and 1 <= args.substeps <= 64):
+        raise UsageError(f"--substeps = {args.substeps}: allowed integers 1 .. 64")
+    if not 100.0 <= args.rate <= 1e5:
+        raise UsageError(f"--rate = {args.rate:g} is out of range: allowed [100, 100000] Hz")
+    if not 1.0 <= args.duration <= 600.0:
+        raise UsageError(f"--duration = {args.duration:g} is out of range: allowed [1, 600] s")
+    sets = expand_set_files(args.sets)
+    setup = paper()._replace(sensors=SENSOR_PRESETS[args.sensors])
+    setup = apply_overrides(setup, sets)
+    log = synth_log(setup, duration=args.duration, rate=args.rate, substeps=args.substeps, seed=args.seed)
+    meta = {"kind": "synthetic_log", "truth_sets": sets, "sensors": args.sensors, "duration_s": args.duration,
+            "rate_hz": args.rate, "substeps": args.substeps, "seed": args.seed,
+            "excitation": Excitation()._asdict()}
+    write_log(args.out, log["t"], log["u"], log["y"], None if args.no_pressure else log["P1"],
+              None if args.no_pressure else log["P2"], meta=meta)
+    print(json.dumps({"out": args.out, "samples": len(log["t"]), **{k: meta[k] for k in ("truth_sets", "seed")}}))
+    return 0
+
+
 def cmd_report(args) -> int:
     from .report import ReportError, build_report, classify
 
@@ -462,7 +556,8 @@ def cmd_report(args) -> int:
 
 
 COMMANDS = {"simulate": cmd_simulate, "table": cmd_table, "sweep": cmd_sweep, "tune": cmd_tune, "report": cmd_report,
-            "search-gains": cmd_search_gains, "merge-gains": cmd_merge_gains, "worst": cmd_worst}
+            "search-gains": cmd_search_gains, "merge-gains": cmd_merge_gains, "worst": cmd_worst,
+            "identify": cmd_identify, "synth-log": cmd_synth_log}
 
 
 def main(argv=None) -> int:
@@ -477,6 +572,10 @@ def main(argv=None) -> int:
     use_compilation_cache()
     parser = build_parser()
     args = parser.parse_args(argv)  # argparse itself exits 2 on unknown choices
+    if args.command == "identify":  # identification runs in float64 (Gauss-Newton on 1e-7 m residuals)
+        from ._platform import enable_x64
+
+        enable_x64()
     if getattr(args, "precision", None) == "float64" and args.command not in ("sweep", "tune"):  # specs decide
         from ._platform import enable_x64
 
