@@ -32,7 +32,8 @@ class ReportError(ValueError):
 
 
 def classify(path: Path) -> tuple[str, dict]:
-    """('sweep', identity), ('tune', summary) or ('worst', summary); raises :class:`ReportError` otherwise."""
+    """('sweep', identity), ('tune', summary), ('worst', summary) or ('identify', identified.json);
+    raises :class:`ReportError` otherwise."""
     path = Path(path)
     if not path.is_dir():
         raise ReportError(f"'{path}' is not a directory")
@@ -51,6 +52,11 @@ def classify(path: Path) -> tuple[str, dict]:
         if missing:
             raise ReportError(f"'{path}': schema mismatch, columns missing: {', '.join(missing)}")
         return "sweep", ident
+    if (path / "identified.json").is_file() and (path / "fit.parquet").is_file():
+        res = json.loads((path / "identified.json").read_text())
+        if res.get("kind") != "identification" or "params" not in res:
+            raise ReportError(f"'{path}': identified.json is not an identification result")
+        return "identify", res
     if (path / "summary.json").is_file() and (path / "found.parquet").is_file():
         summary = json.loads((path / "summary.json").read_text())
         if summary.get("kind") != "worst_case" or "controllers" not in summary:
@@ -63,7 +69,8 @@ def classify(path: Path) -> tuple[str, dict]:
                 raise ReportError(f"'{path}': tuning summary lacks '{k}'")
         return "tune", summary
     raise ReportError(f"'{path}' is neither a sweep dataset (_dataset.json), a tuning result (summary.json and "
-                      "history.parquet) nor a worst-case search (summary.json and found.parquet)")
+                      "history.parquet), a worst-case search (summary.json and found.parquet) nor an "
+                      "identification (identified.json and fit.parquet)")
 
 
 # --- HTML helpers ------------------------------------------------------------------
@@ -431,6 +438,48 @@ def _worst_section(worsts: list, out: Path) -> str:
     return "".join(parts)
 
 
+def _identify_section(idents: list, out: Path) -> str:
+    """Identified parameters with their standard errors, the fit, and the residuals."""
+    if not idents:
+        return ""
+    parts = ['<h2 id="identification">Identification</h2>',
+             "<p>Plant and friction parameters fitted to a rig's log by <code>ehss identify</code>: multiple "
+             "shooting over short windows, Levenberg-Marquardt in log-parameters, standard errors from the "
+             "Gauss-Newton information with the noise the residuals show. A parameter whose relative standard "
+             "error exceeds the threshold, or that ends on a bound, is reported as not identified and gets no "
+             "value in the file's <code>set</code>.</p>"]
+    for path, res in idents:
+        key = path.name
+        rows = [{"parameter": n, "value": q["value"], "std error": q["se"], "relative": q["rel_se"],
+                 "unit": q.get("unit", ""), "identified": "yes" if q["identified"] else
+                 ("no (at a bound)" if q.get("at_bound") else "no"), "start": q.get("start")}
+                for n, q in res["params"].items()]
+        d, f_, nz, m = res["data"], res["fit"], res["noise"], res["method"]
+        frame = pd.read_parquet(path / "fit.parquet")
+        f1 = fig.identification_fit(frame, f"{Path(d['file']).name}: measured and identified model",
+                                    f"ident_fit_{key}.png", out)
+        f2 = fig.identification_residuals(frame, "position residual", f"ident_res_{key}.png", out)
+        f3 = fig.identification_errors(res["params"], "relative standard errors", f"ident_se_{key}.png", out)
+        weak = "".join(f"<li>relative standard error {w['rel_se']:.3g}: "
+                       + ", ".join(f"{_e(k)} {v:+.2f}" for k, v in w["loadings"].items()) + "</li>"
+                       for w in res.get("weak_directions", []))
+        parts.append(
+            f"<h3>{_e(Path(d['file']).name)} ({_e(path)})</h3>"
+            f"<p>{d['samples_used']} samples at {d['rate_hz']:g} Hz ({d['duration_s']:g} s), "
+            f"{'with' if d['pressures'] else 'without'} pressures, sha256 {_e(d['sha256'][:16])}; "
+            f"{m['windows']} windows of {m['window_s']:g} s, {m['substeps']} substeps; "
+            f"{f_['iterations']} iterations, converged {f_['converged']}, {f_.get('seconds', math.nan):.1f} s. "
+            f"Residual RMS: position {f_['rmse_y_m'] * 1e6:.3g} um"
+            + (f", pressure {f_['rmse_p_pa']:.3g} Pa" if f_.get("rmse_p_pa") is not None else "")
+            + f"; estimated noise: position {nz['y_std_m'] * 1e6:.3g} um"
+            + (f", pressure {nz['P_std_pa']:.3g} Pa" if nz.get("P_std_pa") is not None else "") + ".</p>"
+            + _table(pd.DataFrame(rows), f"ident_{key}")
+            + (f"<p>Near-singular directions (the data leave these combinations free):</p><ul>{weak}</ul>"
+               if weak else "")
+            + _img(f1, f1) + _img(f2, f2) + _img(f3, f3))
+    return "".join(parts)
+
+
 def _provenance(sweeps: list, tunes: list) -> str:
     import jax
     import pyarrow.parquet as pq
@@ -483,6 +532,7 @@ def build_report(inputs, out_dir) -> Path:
     sweeps = [(p, info) for p, kind, info in classified if kind == "sweep"]
     tunes = [(p, info) for p, kind, info in classified if kind == "tune"]
     worsts = [(p, info) for p, kind, info in classified if kind == "worst"]
+    idents = [(p, info) for p, kind, info in classified if kind == "identify"]
     body = []
     mc: dict[str, list] = {}
     for path, ident in sweeps:
@@ -497,7 +547,8 @@ def build_report(inputs, out_dir) -> Path:
             body += [_tracking_section(path, ident, df, out), _maps_section(name, df, ident, out),
                      _mc_section(path, ident, df, gset, out), _sensitivity_section(name, df, ident, out)]
     body += [_mc_compare_section(g, out) for g in mc.values() if len(g) > 1]
-    body += [_worst_section(worsts, out), _tune_section(tunes, out), _provenance(sweeps, tunes)]
+    body += [_identify_section(idents, out), _worst_section(worsts, out), _tune_section(tunes, out),
+             _provenance(sweeps, tunes)]
     sections = [b for b in body if b]
     import re
 

@@ -227,3 +227,67 @@ def box_positions(found: pd.DataFrame, box: dict, title: str, name: str, out: Pa
     ax.set_ylim(-0.05, 1.05)
     ax.set_ylabel("position in the box (0 low end, 1 high end)")
     return _finish(fig, ax, title, out, name)
+
+
+def identification_fit(frame: pd.DataFrame, title: str, name: str, out: Path) -> str:
+    """Measured against simulated position (and pressures), with the position residual."""
+    has_p = "P1" in frame.columns
+    n = 3 if has_p else 2
+    fig, axes = plt.subplots(n, 1, figsize=(9, 2.3 * n + 0.8), sharex=True)
+    t = frame["t"].to_numpy()
+    axes[0].plot(t, 1e3 * frame["y"], "k", lw=1.0, label="measured")
+    axes[0].plot(t, 1e3 * frame["y_sim"], color="#1f77b4", lw=0.8, ls="--", label="identified model")
+    axes[0].set_ylabel("position [mm]")
+    axes[0].legend(fontsize=8, loc="upper right")
+    axes[1].plot(t, 1e6 * frame["y_res"], color="#d62728", lw=0.5)
+    axes[1].set_ylabel("residual y [um]")
+    if has_p:
+        for k, c in (("P1", "#2ca02c"), ("P2", "#9467bd")):
+            axes[2].plot(t, 1e-6 * frame[k], color=c, lw=0.6, alpha=0.6, label=f"{k} measured")
+            axes[2].plot(t, 1e-6 * frame[f"{k}_sim"], color="k", lw=0.5, ls="--", label=f"{k} model")
+        axes[2].set_ylabel("pressure [MPa]")
+        axes[2].legend(fontsize=7, ncol=2, loc="upper right")
+    axes[-1].set_xlabel("time [s]")
+    axes[0].set_title(title, fontsize=10)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    return _save(fig, out, name)
+
+
+def identification_residuals(frame: pd.DataFrame, title: str, name: str, out: Path) -> str:
+    """Histogram and autocorrelation of the position residual: white residuals mean the model explains the log."""
+    r = frame["y_res"].to_numpy()
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.2))
+    a.hist(1e6 * r, bins=60, color="#7f7f7f")
+    a.set_xlabel("position residual [um]")
+    a.set_ylabel("samples")
+    rc = r - r.mean()
+    lags = np.arange(0, min(200, len(r) // 4))
+    den = float(np.dot(rc, rc)) or 1.0
+    ac = np.array([np.dot(rc[: len(rc) - k], rc[k:]) / den for k in lags])
+    b.stem(lags, ac, basefmt=" ", markerfmt=" ")
+    b.axhline(2.0 / np.sqrt(len(r)), color="k", ls=":", lw=0.8)
+    b.axhline(-2.0 / np.sqrt(len(r)), color="k", ls=":", lw=0.8)
+    b.set_xlabel("lag [samples]")
+    b.set_ylabel("autocorrelation")
+    for ax in (a, b):
+        ax.grid(alpha=0.3)
+    fig.suptitle(title, fontsize=10)
+    return _save(fig, out, name)
+
+
+def identification_errors(params: dict, title: str, name: str, out: Path) -> str:
+    """Relative standard error per parameter (log axis); hatched bars are not identified."""
+    names = list(params)
+    se = [max(params[n]["rel_se"], 1e-12) for n in names]
+    fig, ax = plt.subplots(figsize=(7, 0.45 * len(names) + 1.2))
+    bars = ax.barh(names, se, color=["#1f77b4" if params[n]["identified"] else "#bbbbbb" for n in names])
+    for bar, n in zip(bars, names):
+        if not params[n]["identified"]:
+            bar.set_hatch("//")
+    ax.set_xscale("log")
+    ax.invert_yaxis()
+    ax.set_xlabel("relative standard error (of the log)")
+    ax.grid(alpha=0.3, axis="x", which="both")
+    ax.set_title(title, fontsize=10)
+    return _save(fig, out, name)
