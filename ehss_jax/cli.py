@@ -498,14 +498,22 @@ def cmd_identify(args) -> int:
     if not args.quiet:
         print(f"{'parameter':18s} {'value':>12s} {'std error':>11s} {'rel':>8s}", file=sys.stderr)
         for n, q in res["params"].items():
-            tag = "" if q["identified"] else "   not identified"
-            print(f"{n:18s} {q['value']:12.5g} {q['se']:11.3g} {q['rel_se']:8.2%}{tag}", file=sys.stderr)
+            if q["identified"]:
+                print(f"{n:18s} {q['value']:12.5g} {q['se']:11.3g} {q['rel_se']:8.2%}", file=sys.stderr)
+            else:
+                why = "on a bound" if q["at_bound"] else f"relative std error {q['rel_se']:.3g}"
+                print(f"{n:18s} {'not identified':>12s} ({why})", file=sys.stderr)
+        if not res["fit"]["adequate"]:
+            print(f"the model does not explain the log (converged {res['fit']['converged']}, position residual "
+                  f"autocorrelation {res['fit']['residual_correlation']:.3g}): nothing is reported as identified",
+                  file=sys.stderr)
         for w in res["weak_directions"]:
             print(f"weak direction (rel. std error {w['rel_se']:.3g}): "
                   + ", ".join(f"{k} {v:+.2f}" for k, v in w["loadings"].items()), file=sys.stderr)
         print(f"wrote {out}/identified.json, fit.parquet, identified_sweep.toml, identified_tune_*.toml",
               file=sys.stderr)
-    line = {"out": out, "identified": {n: q["value"] for n, q in res["params"].items() if q["identified"]},
+    line = {"out": out, "adequate": res["fit"]["adequate"],
+            "identified": {n: q["value"] for n, q in res["params"].items() if q["identified"]},
             "rel_se": {n: q["rel_se"] for n, q in res["params"].items()}, "unidentified": res["unidentified"],
             "rmse_y_um": res["fit"]["rmse_y_m"] * 1e6, "converged": res["fit"]["converged"],
             "seconds": res["fit"]["seconds"]}

@@ -148,13 +148,16 @@ def test_collinear_pair_is_named_not_reported():
     res = idm.result_dict(fit, SimpleNamespace(rate=1000.0, t=fit.t, source="x", sha256=""))
     assert "plant.B" not in res["set"] and "friction.sigma2" not in res["set"]
     assert set(res["unidentified"]) == {"plant.B", "friction.sigma2"}
+    assert res["params"]["plant.B"]["value"] is None and res["params"]["plant.B"]["se"] is None
+    # a robust design must cover what the data leave open: a decade either way of the guess
+    assert res["box"]["plant.B"] == pytest.approx([300.0, 30000.0])
 
 
 def test_a_model_that_cannot_explain_the_log_reports_nothing():
     """An unmodelled 300 N, 3 Hz load: the residual is smooth, the fit is flagged inadequate, and no
     parameter is reported as identified (however small its standard error)."""
     truth = apply_overrides(paper(), ["load.sin_amp=300", "load.sin_freq=3"])
-    fit = idm.identify(_log(truth, 12), paper(), ("plant.beta", "plant.m"))
+    fit = idm.identify(_log(truth, 12), paper(), ("plant.beta", "plant.m"), max_iter=20)
     assert not fit.adequate and fit.whiteness > 0.5
     assert not fit.identified.any()
     # the same fit on the log without the load is adequate and identifies both

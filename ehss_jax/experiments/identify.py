@@ -206,7 +206,8 @@ class Fit(NamedTuple):
     """What :func:`identify` found (numpy values; see :func:`result_dict` for the file form)."""
 
     names: tuple
-    initial: np.ndarray       # starting values
+    given: np.ndarray         # the values given (nominal or --set): the guesses
+    initial: np.ndarray       # starting values (after the regression start)
     value: np.ndarray         # fitted values
     log_se: np.ndarray        # standard errors of log(value)
     se: np.ndarray            # standard errors in the parameters' units (delta method)
@@ -299,6 +300,7 @@ def identify(log, setup: Setup, names=DEFAULT_PARAMS, *, window_s: float = 0.05,
     y = np.asarray(log.y[:n], float)
     has_p = log.P1 is not None
     P = np.stack([log.P1[:n], log.P2[:n]], axis=1).astype(float) if has_p else None
+    given = np.array([float(flatten(setup)[k]) for k in names])
     setup = regression_start(setup, names, t, u, y, P, float(log.rate))
     flat = flatten(setup)
     theta0 = np.log(np.array([float(flat[k]) for k in names]))
@@ -421,7 +423,7 @@ def identify(log, setup: Setup, names=DEFAULT_PARAMS, *, window_s: float = 0.05,
     adequate = bool(converged and whiteness < MAX_RESIDUAL_CORRELATION)
     if not adequate:
         identified[:] = False
-    return Fit(names=names, initial=np.exp(A @ theta0), value=value, log_se=log_se, se=value * log_se,
+    return Fit(names=names, given=given, initial=np.exp(A @ theta0), value=value, log_se=log_se, se=value * log_se,
                correlation=corr, identified=identified, at_bound=at_bound, adequate=adequate,
                whiteness=whiteness, weak=weak, sigma_y=sigma_y,
                sigma_p=sigma_p if has_p else None, rmse_y=float(np.sqrt(np.mean((y_sim - y) ** 2))),
@@ -783,9 +785,13 @@ def result_dict(fit: Fit, log, sets=(), max_rel_se: float = 0.1) -> dict:
     """
     params = {}
     for i, n in enumerate(fit.names):
+        ok = bool(fit.identified[i])
+        # a parameter the data do not identify gets no value: the fit's number is kept apart
+        # ("fitted") for diagnosis, never where a value would be read
         params[n] = {
-            "value": float(fit.value[i]), "se": float(fit.se[i]), "rel_se": float(fit.log_se[i]),
-            "identified": bool(fit.identified[i]), "at_bound": bool(fit.at_bound[i]), "start": float(fit.initial[i]),
+            "value": float(fit.value[i]) if ok else None, "se": float(fit.se[i]) if ok else None,
+            "rel_se": float(fit.log_se[i]), "identified": ok, "at_bound": bool(fit.at_bound[i]),
+            "fitted": float(fit.value[i]), "given": float(fit.given[i]), "start": float(fit.initial[i]),
             "unit": FIELDS[n.rpartition(".")[0]][n.rpartition(".")[2]].unit,
         }
     given = {}
@@ -796,10 +802,11 @@ def result_dict(fit: Fit, log, sets=(), max_rel_se: float = 0.1) -> dict:
     set_values = {**given, **{n: params[n]["value"] for n in fit.names if params[n]["identified"]}}
     box = {}
     for n, q in params.items():
-        span = BOX_SE * q["rel_se"] if q["identified"] else math.log(UNIDENTIFIED_SPAN)
-        span = min(span, math.log(UNIDENTIFIED_SPAN))
+        # identified: +-3 standard errors (at most a decade); not: a decade around the given guess
+        centre, span = ((q["value"], min(BOX_SE * q["rel_se"], math.log(UNIDENTIFIED_SPAN))) if q["identified"]
+                        else (q["given"], math.log(UNIDENTIFIED_SPAN)))
         lo_b, hi_b = math.exp(_log_bound(n, 0)), math.exp(_log_bound(n, 1))
-        box[n] = [max(q["value"] * math.exp(-span), lo_b), min(q["value"] * math.exp(span), hi_b)]
+        box[n] = [max(centre * math.exp(-span), lo_b), min(centre * math.exp(span), hi_b)]
     return {
         "kind": "identification",
         "params": params,
@@ -850,7 +857,8 @@ def spec_text(result: dict, controller: str | None = None, *, name: str = "ident
     lines = [
         f"# Written by ehss identify from {result['data']['file'] or 'a log'} (sha256 {result['data']['sha256'][:12]}):",
         "# every fitted parameter log-uniform over its identified value times exp(+-3 standard errors)",
-        f"# (at most a decade either way; a decade for those the data do not identify: {', '.join(result['unidentified']) or 'none'}).",
+        "# (at most a decade either way), and over a decade either way of the given guess for those the",
+        f"# data do not identify: {', '.join(result['unidentified']) or 'none'}.",
         f'name = "{title}"',
         f'description = "{"robust tuning of " + controller if controller else "Monte Carlo"} over the box identified from {Path(result["data"]["file"]).name or "a log"}"',
         "seed = 11",

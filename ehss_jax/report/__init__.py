@@ -450,9 +450,10 @@ def _identify_section(idents: list, out: Path) -> str:
              "value in the file's <code>set</code>.</p>"]
     for path, res in idents:
         key = path.name
-        rows = [{"parameter": n, "value": q["value"], "std error": q["se"], "relative": q["rel_se"],
+        rows = [{"parameter": n, "value": q["value"] if q["identified"] else "-",
+                 "std error": q["se"] if q["identified"] else "-", "relative": q["rel_se"],
                  "unit": q.get("unit", ""), "identified": "yes" if q["identified"] else
-                 ("no (at a bound)" if q.get("at_bound") else "no"), "start": q.get("start")}
+                 ("no (at a bound)" if q.get("at_bound") else "no"), "given": q.get("given")}
                 for n, q in res["params"].items()]
         d, f_, nz, m = res["data"], res["fit"], res["noise"], res["method"]
         frame = pd.read_parquet(path / "fit.parquet")
