@@ -11,7 +11,8 @@ paper's s30_050 reference. Measured:
 * scipy ``solve_ivp`` (LSODA, one call per sample with the held command) on single
   variations, what most users write, timed on a few variations;
 * ratios engine / numpy and engine / scipy for the PID loop, pair by pair;
-* one tuning gradient step (forward mode, 3 gains) against the forward pass on one batch.
+* one tuning gradient step (forward mode, 3 gains) against the forward pass on one batch;
+* ``ehss identify`` on the shipped sample log: seconds for seven and for eight parameters.
 
 Figures are printed and appended to benchmarks/RESULTS.md; nothing is asserted.
 Usage: python benchmarks/bench.py [--quick]
@@ -375,11 +376,50 @@ def certified_lines(rows, n, duration):
     return out
 
 
+ISSUE14_PARAMS = ("plant.beta", "plant.Ct", "plant.B", "friction.Fc", "friction.Fs", "friction.sigma0",
+                  "friction.sigma2")
+
+
+def identify_lines():
+    """``ehss identify``'s own path on the shipped sample log (10 s at 1 kHz, with pressures), for the
+    issue's seven parameters and for the default set, wall time including compilation."""
+    from ehss_jax.experiments import identify as idm
+    from ehss_jax.experiments.gains import paper
+    from ehss_jax.experiments.rig_log import read_log
+
+    import json
+
+    from ehss_jax.model.params import apply_overrides
+
+    log = read_log(ROOT / "sweeps" / "sample_log.parquet")
+    truth = json.loads((ROOT / "sweeps" / "sample_log_truth.json").read_text())["set"]
+    lines = ["", f"Identification (`ehss identify`'s path, float64, window 50 ms, 4 substeps) on "
+             f"sweeps/sample_log.parquet ({len(log.t)} samples at {log.rate:g} Hz, with pressures), "
+             "wall time including compilation:", "",
+             "| parameters | seconds | iterations | identified | not identified | residual y [um] |", "|---|---|---|---|---|---|"]
+    for label, names in (("issue 14's seven (B and sigma2 act as their sum)", ISSUE14_PARAMS),
+                         ("the default eight", idm.DEFAULT_PARAMS)):
+        # the fields not fitted are known, as identify assumes: given at the log's truth
+        known = [f"{k}={v!r}" for k, v in truth.items() if k not in names and not k.startswith("sensors.")]
+        setup = apply_overrides(paper(), known)
+        t0 = time.perf_counter()
+        fit = idm.identify(log, setup, names)
+        el = time.perf_counter() - t0
+        ok = [n for n, i in zip(fit.names, fit.identified) if i]
+        bad = [n for n, i in zip(fit.names, fit.identified) if not i]
+        lines.append(f"| {label} | {el:.1f} | {fit.iterations} | {len(ok)} | {', '.join(bad) or 'none'} | "
+                     f"{fit.rmse_y * 1e6:.3f} |")
+        print(lines[-1], flush=True)
+    return lines
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="smaller batches (a smoke run)")
     ap.add_argument("--certified-only", action="store_true",
                     help="only the closed loops per second at a certified 1 um (appended to RESULTS.md)")
+    ap.add_argument("--identify-only", action="store_true",
+                    help="only the identification timing on the sample log (appended to RESULTS.md)")
     args = ap.parse_args(argv)
     import jax
 
@@ -387,6 +427,14 @@ def main(argv=None):
 
     E.configure_cpu()  # the flags the ehss command uses, before JAX starts its backends
     E.enable_x64()
+    if args.identify_only:
+        text = "\n".join([f"\n## Identification speed ({datetime.date.today().isoformat()}, `python "
+                          "benchmarks/bench.py --identify-only`)", f"JAX {jax.__version__}, {os.cpu_count()} cores."]
+                         + identify_lines() + [""])
+        print(text)
+        with open(ROOT / "benchmarks" / "RESULTS.md", "a") as f:
+            f.write(text + "\n")
+        return
     if args.certified_only:
         n = 1024 if args.quick else 4096
         lines = [f"\n## Closed loops per second at 1 um ({datetime.date.today().isoformat()}, `python "
@@ -458,6 +506,7 @@ def main(argv=None):
               f"{e_clean['substeps_s'] / sp['substeps_s']:.0f} (batched engine) / "
               f"{e_clean1['substeps_s'] / sp['substeps_s']:.1f} (engine at batch 1) |"]
     lines += certified_lines(certified_rates(1024 if args.quick else 4096), 1024 if args.quick else 4096, 5.0)
+    lines += identify_lines()
     gv = grad_vs_forward(nb, dur)
     (tf, mf), (tg, mg) = gv["forward"], gv["gradient (jacfwd, 3 gains)"]
     lines += ["", f"Gradient of the mean RMSE of {nb} PID runs, float32: forward {tf:.2f} s ({mf / 2**20:.1f} MiB), "

@@ -501,14 +501,16 @@ def cmd_identify(args) -> int:
             if q["identified"]:
                 print(f"{n:18s} {q['value']:12.5g} {q['se']:11.3g} {q['rel_se']:8.2%}", file=sys.stderr)
             else:
-                why = "on a bound" if q["at_bound"] else f"relative std error {q['rel_se']:.3g}"
+                why = ("on a bound" if q["at_bound"] else "no information" if q["rel_se"] is None
+                       else f"relative std error {q['rel_se']:.3g}")
                 print(f"{n:18s} {'not identified':>12s} ({why})", file=sys.stderr)
         if not res["fit"]["adequate"]:
             print(f"the model does not explain the log (converged {res['fit']['converged']}, position residual "
                   f"autocorrelation {res['fit']['residual_correlation']:.3g}): nothing is reported as identified",
                   file=sys.stderr)
         for w in res["weak_directions"]:
-            print(f"weak direction (rel. std error {w['rel_se']:.3g}): "
+            se = "unbounded" if w["rel_se"] is None else f"{w['rel_se']:.3g}"
+            print(f"weak direction (rel. std error {se}): "
                   + ", ".join(f"{k} {v:+.2f}" for k, v in w["loadings"].items()), file=sys.stderr)
         print(f"wrote {out}/identified.json, fit.parquet, identified_sweep.toml, identified_tune_*.toml",
               file=sys.stderr)

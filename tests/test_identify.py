@@ -141,10 +141,11 @@ def test_collinear_pair_is_named_not_reported():
     in the file's set, and the near-singular direction names both. Their sum is still pinned."""
     truth = apply_overrides(paper(), ["plant.B=4000", "friction.sigma2=3000"])
     start = apply_overrides(paper(), ["plant.B=3000", "friction.sigma2=2000"])
-    fit = idm.identify(_log(truth, 11), start, ("plant.B", "friction.sigma2"))
-    assert not fit.identified.any()
+    fit = idm.identify(_log(truth, 11), start, ("plant.beta", "plant.B", "friction.sigma2"))
+    assert list(fit.identified) == [True, False, False]  # beta, which the pair does not touch, is pinned
     assert fit.weak and set(fit.weak[0][1]) == {"plant.B", "friction.sigma2"}
-    assert fit.value.sum() == pytest.approx(7000.0, rel=1e-3)
+    assert fit.value[1:].sum() == pytest.approx(7000.0, rel=1e-3)
+    assert abs(math.log(fit.value[0] / 7e8)) <= 4 * fit.log_se[0]
     res = idm.result_dict(fit, SimpleNamespace(rate=1000.0, t=fit.t, source="x", sha256=""))
     assert "plant.B" not in res["set"] and "friction.sigma2" not in res["set"]
     assert set(res["unidentified"]) == {"plant.B", "friction.sigma2"}

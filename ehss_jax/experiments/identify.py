@@ -92,6 +92,7 @@ SCREEN = (("friction.sigma0", (1e4, 1e5, 1e6, 1e7, 1e8)), ("friction.vs", (1e-3,
 SCREEN_ITER = 10
 # the continuation: (continuity tolerance, parameters free), states alone first
 KAPPA_STAGES = ((1e-1, False), (1e-1, True), (1e-2, True), (1e-3, True), (1e-4, True))
+NULL_INFORMATION = 1e-6  # information below this (a standard error above 1e3 in log units) is none
 MAX_RESIDUAL_CORRELATION = 0.5  # lag-1 autocorrelation of the moving piston's position residual  # weight of the pull towards the guessed states, per unit of STATE_SCALE
 
 
@@ -402,11 +403,27 @@ def identify(log, setup: Setup, names=DEFAULT_PARAMS, *, window_s: float = 0.05,
 
     wy, wp = 1.0 / sigma_y, 1.0 / sigma_p
     H, g, cost, cont = _normal_equations(theta, S, S_guess, blocks, wy, wp, N, p)
-    cov = A @ _parameter_covariance(H, p) @ A.T  # of the log-values
+    cov_i, null_i = _parameter_covariance(H, p)
+    cov = A @ cov_i @ A.T  # of the log-values
     log_se = np.sqrt(np.maximum(np.diag(cov), 0.0))
     d = np.where(log_se > 0, log_se, 1.0)
     corr = cov / np.outer(d, d)
     identified, weak = _identifiability(cov, names, max_rel_se)
+    # directions the data do not inform at all (e.g. B against sigma2, which act only as their
+    # sum): their parameters have no finite standard error; the others' come from the
+    # pseudo-inverse, which is what they are when those directions are free
+    for k in range(null_i.shape[1]):
+        v = A @ null_i[:, k]
+        v = v / np.linalg.norm(v)
+        # any part of an uninformed direction is infinite variance (B = 5000 beside sigma2 = 70
+        # loads only 0.014 on their null direction in logs, yet B can be anything in [0, B + sigma2])
+        named = {names[i]: float(v[i]) for i in np.argsort(-np.abs(v)) if abs(v[i]) > 1e-6}
+        weak.insert(0, (math.inf, named))
+        for i in range(p):
+            if abs(v[i]) > 1e-6:
+                log_se[i] = math.inf
+                corr[i, :] = corr[:, i] = math.nan
+                identified[i] = False
     # A parameter that ends on a bound (its range, or Fs = Fc) is not at an interior minimum:
     # the Gauss-Newton standard error does not describe it, so it is not reported as identified.
     at_bound = (theta <= lo + 1e-6) | (theta >= hi - 1e-6)
@@ -738,14 +755,17 @@ def _hold(H, g, idx):
 
 
 def _parameter_covariance(H, p):
-    """The parameter block of H^-1: the states profiled out (Schur complement), by Cholesky."""
+    """(covariance, null directions) of the parameters: the pseudo-inverse of their information
+    with the states profiled out (Schur complement), and the directions it leaves out."""
     Hss = H[p:, p:]
     Hts = H[:p, p:]
     F = H[:p, :p] - Hts @ np.linalg.solve(Hss, Hts.T)  # the information about the parameters alone
     F = 0.5 * (F + F.T)
     w, V = np.linalg.eigh(F)
-    w = np.maximum(w, 1e-300)
-    return (V / w) @ V.T
+    # a direction whose standard error would exceed 1e3 (in log units: a factor e^1000) carries
+    # no information; inverting its rounding-level eigenvalue would leak 1e280 into the others
+    null = w < NULL_INFORMATION
+    return (V[:, ~null] / w[~null]) @ V[:, ~null].T, V[:, null]
 
 
 def _identifiability(cov, names, max_rel_se):
@@ -783,6 +803,9 @@ def result_dict(fit: Fit, log, sets=(), max_rel_se: float = 0.1) -> dict:
     ``--set @identified.json``; parameters the data do not identify are left out of it.
     ``box`` gives, per fitted parameter, the range a robust design should cover.
     """
+    def num(x):  # JSON has no infinity: an unbounded standard error is null
+        return float(x) if np.isfinite(x) else None
+
     params = {}
     for i, n in enumerate(fit.names):
         ok = bool(fit.identified[i])
@@ -790,7 +813,7 @@ def result_dict(fit: Fit, log, sets=(), max_rel_se: float = 0.1) -> dict:
         # ("fitted") for diagnosis, never where a value would be read
         params[n] = {
             "value": float(fit.value[i]) if ok else None, "se": float(fit.se[i]) if ok else None,
-            "rel_se": float(fit.log_se[i]), "identified": ok, "at_bound": bool(fit.at_bound[i]),
+            "rel_se": num(fit.log_se[i]), "identified": ok, "at_bound": bool(fit.at_bound[i]),
             "fitted": float(fit.value[i]), "given": float(fit.given[i]), "start": float(fit.initial[i]),
             "unit": FIELDS[n.rpartition(".")[0]][n.rpartition(".")[2]].unit,
         }
@@ -811,8 +834,9 @@ def result_dict(fit: Fit, log, sets=(), max_rel_se: float = 0.1) -> dict:
         "kind": "identification",
         "params": params,
         "unidentified": [n for n in fit.names if not params[n]["identified"]],
-        "weak_directions": [{"rel_se": float(s), "loadings": d} for s, d in fit.weak],
-        "correlation": {"names": list(fit.names), "matrix": np.round(fit.correlation, 6).tolist()},
+        "weak_directions": [{"rel_se": num(s), "loadings": d} for s, d in fit.weak],
+        "correlation": {"names": list(fit.names),
+                        "matrix": [[num(round(float(c), 6)) for c in row] for row in fit.correlation]},
         "set": set_values,
         "box": box,
         "noise": {"y_std_m": fit.sigma_y, "P_std_pa": fit.sigma_p},

@@ -451,7 +451,8 @@ def _identify_section(idents: list, out: Path) -> str:
     for path, res in idents:
         key = path.name
         rows = [{"parameter": n, "value": q["value"] if q["identified"] else "-",
-                 "std error": q["se"] if q["identified"] else "-", "relative": q["rel_se"],
+                 "std error": q["se"] if q["identified"] else "-",
+                 "relative": "unbounded" if q["rel_se"] is None else q["rel_se"],
                  "unit": q.get("unit", ""), "identified": "yes" if q["identified"] else
                  ("no (at a bound)" if q.get("at_bound") else "no"), "given": q.get("given")}
                 for n, q in res["params"].items()]
@@ -461,7 +462,7 @@ def _identify_section(idents: list, out: Path) -> str:
                                     f"ident_fit_{key}.png", out)
         f2 = fig.identification_residuals(frame, "position residual", f"ident_res_{key}.png", out)
         f3 = fig.identification_errors(res["params"], "relative standard errors", f"ident_se_{key}.png", out)
-        weak = "".join(f"<li>relative standard error {w['rel_se']:.3g}: "
+        weak = "".join(f"<li>relative standard error {'unbounded' if w['rel_se'] is None else format(w['rel_se'], '.3g')}: "
                        + ", ".join(f"{_e(k)} {v:+.2f}" for k, v in w["loadings"].items()) + "</li>"
                        for w in res.get("weak_directions", []))
         parts.append(

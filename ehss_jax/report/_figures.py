@@ -279,7 +279,8 @@ def identification_residuals(frame: pd.DataFrame, title: str, name: str, out: Pa
 def identification_errors(params: dict, title: str, name: str, out: Path) -> str:
     """Relative standard error per parameter (log axis); hatched bars are not identified."""
     names = list(params)
-    se = [max(params[n]["rel_se"], 1e-12) for n in names]
+    # an unbounded error (a direction with no information) is drawn at 1e3, off the useful scale
+    se = [1e3 if params[n]["rel_se"] is None else max(params[n]["rel_se"], 1e-12) for n in names]
     fig, ax = plt.subplots(figsize=(7, 0.45 * len(names) + 1.2))
     bars = ax.barh(names, se, color=["#1f77b4" if params[n]["identified"] else "#bbbbbb" for n in names])
     for bar, n in zip(bars, names):
