@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test table sweep sweep-nominal tune robust-gains worst bench bench-tune bench-worst report clean
+.PHONY: install test table sweep sweep-nominal tune robust-gains worst identify sample-log bench bench-tune bench-worst bench-identify report clean
 
 # The venv is rebuilt when pyproject.toml changes (the stamp is older than it).
 $(STAMP): pyproject.toml
@@ -59,8 +59,24 @@ results/monte_carlo/_manifest.json: | $(STAMP)
 
 worst: $(STAMP) $(WORST)
 
+# Identification on the shipped rig log (sweeps/sample_log.parquet, truth in sweeps/sample_log_truth.json):
+# identify -> tune each controller robustly over the identified box -> Table 2 on the identified plant
+# with the tuned gains. Outputs in results/identify/sample_log/ (about 10 minutes here, most of it tuning).
+IDENT := results/identify/sample_log
+identify: $(STAMP)
+	$(BIN)/ehss identify sweeps/sample_log.parquet --out $(IDENT)
+	for c in pid bsc wfc; do $(BIN)/ehss tune $(IDENT)/identified_tune_$$c.toml --quiet --out $(IDENT)/tune_$$c || exit 1; done
+	$(BIN)/ehss table --set @$(IDENT)/identified.json $(foreach c,pid bsc wfc,--gains $(IDENT)/tune_$(c)/gains.json) \
+		--out $(IDENT)/table2.parquet
+
+# Regenerate the shipped sample log from its documented truth (the tests check it is reproduced).
+sample-log: $(STAMP)
+	$(BIN)/ehss synth-log --set @sweeps/sample_log_truth.json --seed 2026 --out sweeps/sample_log.parquet
+
 # the robust-gains tuning runs, where make robust-gains has left them (the report then compares their methods)
 ROBUST_RUNS = $(patsubst %/summary.json,%,$(wildcard results/robust/robust_*/*/summary.json))
+# and the identification of the sample log, where make identify has left it
+IDENT_RUNS = $(patsubst %/identified.json,%,$(wildcard $(IDENT)/identified.json))
 
 # The report on the default datasets; each is produced first if missing (sweeps resume, so a
 # finished one costs nothing).
@@ -77,7 +93,7 @@ report: $(STAMP)
 	$(MAKE) worst
 	$(BIN)/ehss report results/paper_table2 results/paper_table2_nominal results/paper_table2_tuned \
 		results/monte_carlo results/monte_carlo_nominal results/robustness_map \
-		results/tune/tune_pid results/tune/tune_bsc results/tune/tune_wfc $(ROBUST_RUNS) results/worst/monte_carlo \
+		results/tune/tune_pid results/tune/tune_bsc results/tune/tune_wfc $(ROBUST_RUNS) results/worst/monte_carlo $(IDENT_RUNS) \
 		--out results/report
 
 # Throughput against numpy and scipy, side by side (figures appended to benchmarks/RESULTS.md).
@@ -90,6 +106,12 @@ bench-tune: $(STAMP)
 # found against sampled worst cases, with each set of sensitivity windows (about 12 minutes)
 bench-worst: $(STAMP) results/monte_carlo/_manifest.json
 	$(BIN)/python benchmarks/worst_compare.py
+
+# Identification: calibration of the standard errors on 24 synthetic logs (about 20 minutes), then the
+# speed on the sample log (also part of make bench).
+bench-identify: $(STAMP)
+	$(BIN)/python benchmarks/identify_calibration.py --n 24
+	$(BIN)/python benchmarks/bench.py --identify-only
 
 table: $(STAMP)
 	$(BIN)/ehss table --out results/table2.parquet

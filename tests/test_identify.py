@@ -211,6 +211,7 @@ def test_cli_writes_a_usable_result(cli_run, capsys):
         assert q["identified"]
         assert abs(math.log(q["value"] / true)) <= 4 * q["rel_se"] + 1e-9
         assert res["set"][n] == q["value"]
+        assert res["set"][f"model.{n}"] == q["value"]  # and the controllers are designed on it
     assert res["set"]["friction.Fs"] == 150.0  # the given value travels with the file
     frame = pd.read_parquet(out / "fit.parquet")
     assert {"t", "u", "y", "y_sim", "y_res", "P1", "P1_sim", "P2_sim"} <= set(frame.columns)
@@ -227,6 +228,8 @@ def test_cli_writes_a_usable_result(cli_run, capsys):
     # --set @identified.json reproduces the identified plant
     setup = apply_overrides(paper(), [f"@{out / 'identified.json'}"])
     assert float(setup.plant.m) == res["params"]["plant.m"]["value"]
+    assert float(setup.model.plant.m) == res["params"]["plant.m"]["value"]
+    assert sweep.fixed["model.friction.Fc"] == res["params"]["friction.Fc"]["value"]
 
 
 def test_report_has_an_identification_section(cli_run, tmp_path):

@@ -799,8 +799,9 @@ def result_dict(fit: Fit, log, sets=(), max_rel_se: float = 0.1) -> dict:
     """The content of ``identified.json``.
 
     ``set`` holds ``--set`` assignments that reproduce the identified plant (the given
-    ``--set`` values and every identified parameter), so the file is usable as
-    ``--set @identified.json``; parameters the data do not identify are left out of it.
+    ``--set`` values and every identified parameter, for the truth and as ``model.*`` for the
+    model-based controllers' design model), so the file is usable as ``--set @identified.json``;
+    parameters the data do not identify are left out of it.
     ``box`` gives, per fitted parameter, the range a robust design should cover.
     """
     def num(x):  # JSON has no infinity: an unbounded standard error is null
@@ -822,7 +823,14 @@ def result_dict(fit: Fit, log, sets=(), max_rel_se: float = 0.1) -> dict:
         k, _, v = item.partition("=")
         if k.strip() not in fit.names:
             given[k.strip()] = float(v)
-    set_values = {**given, **{n: params[n]["value"] for n in fit.names if params[n]["identified"]}}
+    # the identified plant, and the same values as the model-based controllers' design model:
+    # after identification the controllers are designed on what is known
+    # (the given values of plant and friction fields are known to the designer too, unless
+    # the --set gave the model its own)
+    ident = {n: params[n]["value"] for n in fit.names if params[n]["identified"]}
+    known = {k: v for k, v in given.items() if k.split(".")[0] in ("plant", "friction")}
+    set_values = {**given, **ident}
+    set_values.update({f"model.{k}": v for k, v in {**known, **ident}.items() if f"model.{k}" not in given})
     box = {}
     for n, q in params.items():
         # identified: +-3 standard errors (at most a decade); not: a decade around the given guess
