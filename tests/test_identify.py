@@ -285,3 +285,13 @@ def test_set_file_errors_name_the_file(tmp_path):
 
 def test_cli_default_set_is_the_library_default():
     assert cli.IDENTIFY_DEFAULT == idm.DEFAULT_PARAMS
+
+
+def test_position_alone_identifies_the_hydraulics():
+    """Without pressure sensors (no regression start, position residuals only) beta and m still
+    come out, within their standard errors, from a wrong first guess."""
+    truth = apply_overrides(paper(), ["plant.beta=9e8", "plant.m=70"])
+    fit = idm.identify(_log(truth, 21, pressures=False), paper(), ("plant.beta", "plant.m"))
+    assert fit.adequate and fit.identified.all() and fit.P is None and fit.sigma_p is None
+    z = np.abs(np.log(fit.value / np.array([9e8, 70.0]))) / fit.log_se
+    assert np.all(z <= 4.0), z
