@@ -46,9 +46,7 @@ def draw_truths(names, n, seed, spec_path=ROOT / "sweeps" / "monte_carlo.toml"):
     rng = np.random.default_rng(seed)
     out = []
     for _ in range(n):
-        x = rng.uniform(size=len(box.paths))
-        val = {p: float(np.exp(np.log(lo) + xi * (np.log(hi) - np.log(lo))) if lg else lo + xi * (hi - lo))
-               for p, xi, lo, hi, lg in zip(box.paths, x, box.lo, box.hi, box.log)}
+        val = {p: float(v[0]) for p, v in box.values(rng.uniform(size=(1, len(box.paths)))).items()}
         truth = paper()
         tv = {}
         for p in names:

@@ -533,12 +533,10 @@ def cmd_synth_log(args) -> int:
     enable_x64()
     if not str(args.out).lower().endswith((".parquet", ".csv")):
         raise UsageError(f"--out '{args.out}': the log is written as .parquet or .csv")
-    if not (isinstance(args.substeps, int) and 1 <= args.substeps <= 64):
-        raise UsageError(f"--substeps = {args.substeps}: allowed integers 1 .. 64")
-    if not 100.0 <= args.rate <= 1e5:
-        raise UsageError(f"--rate = {args.rate:g} is out of range: allowed [100, 100000] Hz")
-    if not 1.0 <= args.duration <= 600.0:
-        raise UsageError(f"--duration = {args.duration:g} is out of range: allowed [1, 600] s")
+    check_flag("--substeps", args.substeps, CLI["log_substeps"])
+    check_flag("--rate", args.rate, CLI["log_rate"])
+    check_flag("--duration", args.duration, CLI["log_duration"])
+    check_flag("--seed", args.seed, SPEC["seed"])
     sets = expand_set_files(args.sets)
     setup = paper()._replace(sensors=SENSOR_PRESETS[args.sensors])
     setup = apply_overrides(setup, sets)

@@ -43,9 +43,7 @@ def _truths(n, seed):
     rng = np.random.default_rng(seed)
     out = []
     for _ in range(n):
-        x = rng.uniform(size=len(box.paths))
-        val = {p: float(np.exp(np.log(lo) + xi * np.log(hi / lo)) if lg else lo + xi * (hi - lo))
-               for p, xi, lo, hi, lg in zip(box.paths, x, box.lo, box.hi, box.log)}
+        val = {p: float(v[0]) for p, v in box.values(rng.uniform(size=(1, len(box.paths)))).items()}
         val["friction.Fs"] = val["friction.Fc"] * val["friction.Fs_ratio"]
         truth = paper()
         for p in (*idm.DEFAULT_PARAMS, "sensors.pos_noise", "sensors.p_noise"):

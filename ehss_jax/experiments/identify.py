@@ -32,7 +32,7 @@ log(Fs/Fc) >= 0. The step is Levenberg-Marquardt (Marquardt's scaling by the dia
 Nielsen's damping update) with box bounds held by an active set.
 
 Getting there from afar: the continuity tolerance is tightened in stages (1e-1 to 1e-4 of
-the state scales; the window states alone move first), so each window first fits its own
+the state scales, then 1e-5 for the final fit; the window states alone move first), so each window first fits its own
 data; an equation-error regression on the measured pressures gives the first m, B, Fc,
 beta and Ct (:func:`regression_start`); and a few loose-continuity iterations from each
 decade of sigma0 and of vs pick those two (``SCREEN``), which a local step misses from afar.
@@ -245,11 +245,12 @@ def check_params(names, setup: Setup) -> tuple:
     names = tuple(n.strip() for n in names if n.strip())
     if not names:
         raise ParamError(f"--params is empty: give GROUP.FIELD paths, e.g. {','.join(DEFAULT_PARAMS[:3])}")
+    flat = flatten(setup)
     for n in names:
         if n not in IDENTIFIABLE:
             raise ParamError(f"--params: '{n}' cannot be identified{suggest(n, IDENTIFIABLE)}; "
                              f"allowed: {', '.join(IDENTIFIABLE)}")
-        v = float(flatten(setup)[n])
+        v = float(flat[n])
         if not v > 0:
             raise ParamError(f"--params: {n} = {v:g} cannot start a log-space fit: "
                              f"give a positive first guess with --set {n}=VALUE")
@@ -305,11 +306,10 @@ def identify(log, setup: Setup, names=DEFAULT_PARAMS, *, window_s: float = 0.05,
     setup = regression_start(setup, names, t, u, y, P, float(log.rate))
     flat = flatten(setup)
     theta0 = np.log(np.array([float(flat[k]) for k in names]))
-    # the fit stays within 5 decades of the given guesses (and the fields' ranges): a parameter
+    # the fit stays within 5 decades of its start (and the fields' ranges): a parameter
     # the data do not pin must not run off to 1e-30 and take the conditioning with it
-    guess = np.log(np.array([float(flatten(setup)[k]) for k in names]))
-    lo = np.maximum([_log_bound(k, 0) for k in names], guess - math.log(1e5))
-    hi = np.minimum([_log_bound(k, 1) for k in names], guess + math.log(1e5))
+    lo = np.maximum([_log_bound(k, 0) for k in names], theta0 - math.log(1e5))
+    hi = np.minimum([_log_bound(k, 1) for k in names], theta0 + math.log(1e5))
 
     u_w = jnp.asarray(u.reshape(N, W))
     y_w = jnp.asarray(y.reshape(N, W))
@@ -942,7 +942,7 @@ def run_identify(data, setup: Setup, names=DEFAULT_PARAMS, *, out_dir, sets=(), 
     import time
 
     from .rig_log import read_log
-    from .store import atomic_write_bytes
+    from .store import atomic_write_bytes, write_table_atomic
 
     names = check_params(names, setup)
     if not 0 < max_rel_se < 10:
@@ -959,17 +959,12 @@ def run_identify(data, setup: Setup, names=DEFAULT_PARAMS, *, out_dir, sets=(), 
     res["fit"]["seconds"] = time.perf_counter() - t0
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    import io
-
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
-    buf = io.BytesIO()
     table = pa.Table.from_pandas(fit_frame(fit), preserve_index=False)
     table = table.replace_schema_metadata({**(table.schema.metadata or {}), b"ehss": json.dumps(
         {"kind": "identification_fit", "data": res["data"]}).encode()})
-    pq.write_table(table, buf)
-    atomic_write_bytes(out / FIT_FILE, buf.getvalue())
+    write_table_atomic(out / FIT_FILE, table)
     atomic_write_bytes(out / "identified_sweep.toml", spec_text(res).encode())
     for c in ("pid", "bsc", "wfc"):
         atomic_write_bytes(out / f"identified_tune_{c}.toml", spec_text(res, c).encode())

@@ -160,6 +160,9 @@ CLI: dict[str, Key] = {
     "starts": Key(int, 1, 4096, doc="climbs of ehss worst per controller"),
     "steps": Key(int, 0, 1000, doc="ascent steps of each climb of ehss worst"),
     "window_s": Key(float, 0.0, 1e4, lo_open=True, doc="sensitivity window of ehss worst's gradients [s]"),
+    "log_duration": Key(float, 1.0, 600.0, doc="length of an ehss synth-log log [s]"),
+    "log_rate": Key(float, 100.0, 1e5, doc="sample rate of an ehss synth-log log [Hz]"),
+    "log_substeps": Key(int, 1, 64, doc="truth plant substeps per sample of ehss synth-log"),
 }
 
 
