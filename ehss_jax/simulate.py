@@ -67,6 +67,25 @@ def dtype_of(config: SimConfig):
     raise ValueError(f"precision must be 'float32' or 'float64', got {config.precision!r}")
 
 
+def control_sample(ctrl, x, cs, ym_prev, vf_prev, u_prev, noise, t, gains, params: Params, scenario: Scenario,
+                   model: Model, T):
+    """One control sample up to the valve: measure, reference, controller step, delay.
+
+    The loop's own code for steps 1 to 3 of the module docstring, also linearised by
+    :mod:`ehss_jax.stability`. Returns ``(meas, ym, vf, ref, cs_new, u, u_ok, u_applied)``:
+    ``u`` is the command (0 where the controller gave a non-finite one, flagged by
+    ``u_ok``) and ``u_applied`` the one the valve receives this sample, before saturation.
+    """
+    s = params.sensors
+    meas, ym, vf = sens.measure(x, ym_prev, vf_prev, noise, s, T)
+    ref = reference(t, scenario)
+    cs_new, u = ctrl.step(cs, meas, ref, gains, model, T)
+    u_ok = jnp.isfinite(u)
+    u = jnp.where(u_ok, u, 0.0)
+    u_app = jnp.where(s.delay > 0.5, u_prev, u)
+    return meas, ym, vf, ref, cs_new, u, u_ok, u_app
+
+
 def simulate(controller: str, gains, params: Params, scenario: Scenario, key, config: SimConfig = SimConfig(),
              model: Model | None = None, substeps=None, window=None) -> Result:
     """Run one closed-loop experiment.
@@ -106,7 +125,6 @@ def simulate(controller: str, gains, params: Params, scenario: Scenario, key, co
     h = T / (config.substeps if substeps is None else jnp.asarray(substeps).astype(dtype))
     p = params.plant
     m_true = p.m * scenario.mass_factor
-    s = params.sensors
     a_rand = jnp.exp(-TWO_PI * params.load.rand_bw * T)
     b_rand = jnp.sqrt(1.0 - a_rand * a_rand) * params.load.rand_std
 
@@ -130,12 +148,8 @@ def simulate(controller: str, gains, params: Params, scenario: Scenario, key, co
         # stored once, whereas XLA fuses the 20 integer rounds into every consumer of the
         # normals (9 copies of them, 2x slower closed loop, when drawn and used in one step).
         noise32_next = noise_mod.normals4(key, k + 1)
-        meas, ym, vf = sens.measure(x, aux[_YM_PREV], aux[_VF], noise, s, T)
-        ref = reference(t, scenario)
-        cs_new, u = ctrl.step(cs, meas, ref, gains, model, T)
-        u_ok = jnp.isfinite(u)
-        u = jnp.where(u_ok, u, 0.0)
-        u_app = jnp.where(s.delay > 0.5, aux[_U_PREV], u)
+        meas, ym, vf, ref, cs_new, u, u_ok, u_app = control_sample(
+            ctrl, x, cs, aux[_YM_PREV], aux[_VF], aux[_U_PREV], noise, t, gains, params, scenario, model, T)
         us = jnp.clip(u_app, -p.umax, p.umax)
         d_rand = a_rand * aux[_DRAND] + b_rand * noise[3]
 

@@ -1,6 +1,6 @@
 """The package's shape: importing it changes no global state, and imports run one way.
 
-Layers, bottom to top: ``model`` < ``simulate`` < ``experiments`` < ``report`` < ``cli``
+Layers, bottom to top: ``model`` < ``simulate`` (and ``stability``, its linearisation) < ``experiments`` < ``report`` < ``cli``
 (the package ``__init__`` re-exports and sits above all of them). A module may import
 from its own layer or any layer below it, never above.
 """
@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 PKG = Path(__file__).resolve().parents[1] / "ehss_jax"
-LAYERS = {"model": 0, "simulate": 1, "experiments": 2, "report": 3, "cli": 4}
+LAYERS = {"model": 0, "simulate": 1, "stability": 1, "experiments": 2, "report": 3, "cli": 4}
 # shared leaves every layer may read
 LEAVES = {"_version", "_platform", "_retarget", "data"}
 

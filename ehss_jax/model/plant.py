@@ -277,6 +277,45 @@ def substep(x, us, t, h, d_extra, prm: Params, m):
     return jnp.stack(_step(tuple(x[i] for i in range(6)), us, t, d_extra, coefficients(prm, m, h)))
 
 
+def tracking_state(ref, t, prm: Params, m):
+    """The plant state that follows the reference exactly at time t, quasi-statically.
+
+    ``ref = [x1d, dx1d, ddx1d, ...]``. Position and velocity are the reference's; the bristles
+    are at their steady state; the chambers carry the force of MODEL.md section 1's momentum
+    balance, ``A1 P1 - A2 P2 = m ddx1d + B dx1d + Ff_ss(dx1d) + d(t)``, split so that the
+    two orifices pass the piston's flows (``R1 / R2 = A1 / A2``, compressibility and leakage
+    neglected in the split); the spool passes chamber 1's flow including leakage. An
+    operating point for a frozen-time linearisation (:mod:`ehss_jax.stability`), not an
+    equilibrium: a reference that moves has none.
+
+    Args:
+        ref: reference and its derivatives (at least 3 entries).
+        t: time [s] (for the deterministic load).
+        prm: truth parameters.
+        m: moving mass actually present [kg].
+
+    Returns:
+        state array (6,) ``[y, v, P1, P2, z, xv]``.
+    """
+    p, c = prm.plant, fr_mod.lugre(prm.friction)
+    y, v, a = ref[0], ref[1], ref[2]
+    _, z = fr_mod.bristle(v, c)
+    F = m * a + p.B * v + fr_mod.steady_state_force(v, c) + load_force(t, prm.load)
+    r2 = (p.A1 / p.A2) ** 2
+    pos = v >= 0
+    # xv >= 0: Ps - P1 = r2 (P2 - Pr); xv < 0: P1 - Pr = r2 (Ps - P2); both are
+    # P1 = hi - r2 (P2 - lo) with (hi, lo) the rails chamber 1 and 2 drain to; and F = A1 P1 - A2 P2
+    hi, lo = jnp.where(pos, p.Ps, p.Pr), jnp.where(pos, p.Pr, p.Ps)
+    P2 = (p.A1 * (hi + r2 * lo) - F) / (p.A1 * r2 + p.A2)
+    P2 = jnp.clip(P2, 0.0, p.Ps)
+    P1 = jnp.clip(hi - r2 * (P2 - lo), 0.0, p.Ps)  # the same line for both spool signs
+    R1, _ = valve_roots(P1, P2, pos, p.Ps, p.Pr)
+    flow = p.A1 * v + p.Ct * (P1 - P2)
+    floor = 1e-3 * jnp.sqrt(p.Ps)
+    xv = jnp.clip(flow / (p.kq * jnp.maximum(R1, floor)), -p.umax, p.umax)
+    return jnp.stack([y, v, P1, P2, z, xv])
+
+
 def initial_state(prm: Params, dtype=None):
     """At rest at y0, both chambers at Ps/2, spool and bristles at zero."""
     p = prm.plant

@@ -1,0 +1,183 @@
+"""Frozen-time linear stability (ehss_jax.stability) against independent references: numpy's
+eigensolver, the simulated loop's own growth, the momentum and orifice equations written here,
+and the stability-informed tuning gradient against its definition."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ehss_jax import stability as stab
+from ehss_jax.model import plant as plant_mod
+from ehss_jax.model.params import SENSOR_PRESETS, PIDGains, Setup, SimConfig
+from ehss_jax.simulate import TRAJ_FIELDS, simulate
+
+
+def numpy_log_radius(J):
+    J = np.asarray(J, dtype=float)
+    frozen = np.all(J == np.eye(len(J)), axis=1)
+    J = np.where(frozen[:, None] | frozen[None, :], 0.0, J)
+    return np.log(np.max(np.abs(np.linalg.eigvals(J))))
+
+
+def test_log_spectral_radius_matches_numpy_eig():
+    rng = np.random.default_rng(0)
+    mats = []
+    for n in (3, 6, 10):
+        A = rng.normal(size=(n, n)) / np.sqrt(n)
+        D = np.diag(10.0 ** rng.uniform(-6, 6, n))  # badly scaled, as loop states are (m, Pa, V)
+        mats.append(D @ A @ np.linalg.inv(D))
+    R = np.array([[0.0, -1.0], [1.0, 0.0]]) * 0.999  # a complex dominant pair
+    mats.append(np.block([[R, np.ones((2, 2))], [np.zeros((2, 2)), 0.5 * np.eye(2)]]))
+    mats.append(np.array([[0.9, 1.0, 0.0], [0.0, 0.9, 1.0], [0.0, 0.0, 0.9]]))  # a Jordan block (defective)
+    F = np.array([[0.5, 2.0, 0.0], [0.0, 1.0, 0.0], [0.3, 0.1, 0.2]])  # row 1 frozen: eigenvalue 1 removed
+    mats.append(F)
+    for J in mats:
+        got = float(stab.log_spectral_radius(jnp.asarray(J)))
+        assert got == pytest.approx(numpy_log_radius(J), abs=5e-4)
+    assert numpy_log_radius(F) == pytest.approx(np.log(0.5))
+
+
+def test_log_spectral_radius_derivative():
+    """Matches central differences at a simple dominant eigenvalue, and stays finite at a
+    repeated one (where an eigensolver's derivative is NaN)."""
+    rng = np.random.default_rng(1)
+    A = jnp.asarray(rng.normal(size=(5, 5)))
+    dA = jnp.asarray(rng.normal(size=(5, 5)))
+    f = lambda s: stab.log_spectral_radius(A + s * dA)
+    d = float(jax.grad(f)(0.0))
+    eps = 1e-6
+    fd = (numpy_log_radius(A + eps * dA) - numpy_log_radius(A - eps * dA)) / (2 * eps)
+    assert d == pytest.approx(fd, rel=1e-3, abs=1e-6)
+    twin = jnp.diag(jnp.array([0.8, 0.8, 0.3]))
+    g = jax.grad(lambda M: stab.log_spectral_radius(M))(twin)
+    assert np.all(np.isfinite(np.asarray(g)))
+
+
+def test_tracking_state_balances_the_momentum_and_the_orifices():
+    """The operating point carries the reference's force and passes the piston's flow,
+    by MODEL.md section 1 written out here."""
+    st = Setup()
+    p, fr = st.plant, st.friction
+    for t in (0.1, 0.7, 1.3, 2.9):
+        w = 2 * np.pi * 0.5
+        ref = jnp.array([0.03 * np.sin(w * t), 0.03 * w * np.cos(w * t), -0.03 * w * w * np.sin(w * t), 0.0])
+        x = np.asarray(plant_mod.tracking_state(ref, t, st.params, p.m))
+        y, v, P1, P2, z, xv = x
+        g = fr.Fc + (fr.Fs - fr.Fc) * np.exp(-(abs(v) / fr.vs) ** fr.lam)
+        assert z == pytest.approx(np.sign(v) * g / fr.sigma0, rel=1e-9)
+        Ff = g * np.sign(v) + fr.sigma2 * v  # dz = 0 at the steady state
+        assert p.A1 * P1 - p.A2 * P2 == pytest.approx(p.m * float(ref[2]) + p.B * v + Ff, rel=1e-9, abs=1e-6)
+        R1 = np.sqrt(p.Ps - P1) if v >= 0 else np.sqrt(P1 - p.Pr)
+        R2 = np.sqrt(P2 - p.Pr) if v >= 0 else np.sqrt(p.Ps - P2)
+        assert p.kq * xv * R1 == pytest.approx(p.A1 * v + p.Ct * (P1 - P2), rel=1e-9)
+        assert R1 / R2 == pytest.approx(p.A1 / p.A2, rel=1e-9)  # the two orifices pass equal piston flows
+        assert (y, v) == pytest.approx((float(ref[0]), float(ref[1])))
+
+
+def _simulated_growth(kp, ki, cfg, st, sc, y0s=(1e-8, 2e-8)):
+    """Growth rate of the difference of two simulated runs that differ only in a tiny initial
+    offset: the loop's linear dynamics, with any steady offset cancelled."""
+    ys = []
+    for y0 in y0s:
+        params = st.params._replace(sensors=SENSOR_PRESETS["clean"], plant=st.plant._replace(y0=y0))
+        res = simulate("pid", PIDGains(kp=kp, ki=ki, kd=0.0, tf=0.002), params, sc, jax.random.key(0), cfg, st.model)
+        ys.append(np.asarray(res.trajectory)[:, TRAJ_FIELDS.index("y")])
+    env = np.abs(ys[1] - ys[0]).reshape(-1, 25).max(axis=1)  # 25 ms envelopes
+    t = (np.arange(len(env)) + 0.5) * 0.025
+    keep = (t > 0.05) & (env < 1e-5) & (env > 1e-16)  # linear regime, above round-off
+    return np.polyfit(t[keep], np.log(env[keep]), 1)[0], params
+
+
+@pytest.mark.parametrize("kp, ki, unstable", [(2000.0, 0.0, True), (3000.0, 0.0, True), (1000.0, 3e4, False)])
+def test_growth_rate_predicts_the_simulated_loop(kp, ki, unstable):
+    """PID holding a set point on the nominal plant, clean sensors, float64: the predicted
+    growth rate is the rate at which a small perturbation of the simulated loop grows
+    (within 15 %), and a loop that decays is predicted stable."""
+    st = Setup()
+    sc = st.scenario._replace(amp=0.0, settle=0.0)
+    cfg = SimConfig(duration=0.6, substeps=4, record_every=1)
+    measured, params = _simulated_growth(kp, ki, cfg, st, sc)
+    predicted = float(stab.loop_growth("pid", PIDGains(kp=kp, ki=ki, kd=0.0, tf=0.002), params, sc, st.model, cfg))
+    if unstable:
+        assert measured > 3.0 and predicted == pytest.approx(measured, rel=0.15)
+    else:
+        assert measured < -10.0
+        assert predicted < 1.0 / cfg.duration  # at most the neutral mode of LuGre's memory at rest
+
+
+def test_stability_informed_gradient(tmp_path):
+    """The loss value is the plain one; a stable run keeps its pathwise derivative, an
+    unstable one is credited with its own size along its stabilising direction (the
+    definition in tune._stabilising, computed here from loop_growth by central differences)."""
+    from ehss_jax.experiments.spec import parse_spec
+    from ehss_jax.experiments.tune import make_batch, make_runs, tune_config
+
+    text = """
+name = "t_stab"
+seed = 3
+precision = "float64"
+duration = 0.6
+settle = 0.2
+substeps = 4
+sensors = "clean"
+controllers = ["pid"]
+scenarios = ["s30_050"]
+[sampling]
+n = 4
+[params.plant]
+m = { dist = "loguniform", low = 20.0, high = 300.0 }
+[tune]
+gains = ["kp", "ki", "kd"]
+loss = "rmse"
+max_evals = 10
+"""
+    spec = parse_spec(text)
+    cfg = tune_config(spec)
+    batch = make_batch(spec, spec.seed, spec.n_samples)
+    runs = make_runs(spec, cfg, spec.config())
+    phi = jnp.log(jnp.array([1500.0, 3e4, 2.0]))
+    def jac(run_fn, stability):
+        def f(p):
+            terms, aux = run_fn(p, batch, None, stability)
+            return terms, (terms, aux["loss"])
+        J, (terms, loss) = jax.jacfwd(f, has_aux=True)(phi)
+        return np.asarray(J), np.asarray(terms), float(loss)
+
+    J_plain, plain, loss_p = jac(runs, False)
+    J_inf, informed, loss_s = jac(runs, True)
+    np.testing.assert_array_equal(plain, informed)
+    assert loss_p == loss_s
+
+    setup = batch[0]
+    config = spec.config()
+
+    @jax.jit
+    def growth_of(p, row):
+        g = PIDGains(kp=jnp.exp(p[0]), ki=jnp.exp(p[1]), kd=jnp.exp(p[2]), tf=0.002)
+        return stab.loop_growth("pid", g, row.params, row.scenario, row.model, config)
+
+    def growth(p, i):
+        return float(growth_of(jnp.asarray(p), jax.tree_util.tree_map(lambda a: a[i] if np.ndim(a) else a, setup)))
+
+    n_unstable = 0
+    for i in range(len(batch[1])):
+        g0 = growth(np.asarray(phi), i)
+        if g0 <= 1.0 / spec.duration:
+            np.testing.assert_allclose(J_inf[:, i], J_plain[:, i], rtol=1e-12)
+            continue
+        n_unstable += 1
+        eps = 1e-4
+        dg = np.array([(growth(np.asarray(phi.at[j].add(eps)), i) - growth(np.asarray(phi.at[j].add(-eps)), i))
+                       / (2 * eps) for j in range(3)])
+        unit = dg / np.linalg.norm(dg)
+        for term in range(2):  # the RMSE and the overdrive
+            np.testing.assert_allclose(J_inf[term, i], plain[term, i] * unit, rtol=2e-3,
+                                       atol=1e-9)
+    assert 1 <= n_unstable < len(batch[1])  # at these gains the heavy plants' loops grow, the light ones' do not
+    # reverse mode (w/FC's specs) takes each run's direction by one reverse pass per run: the same
+    import dataclasses
+
+    runs_rev = make_runs(spec, dataclasses.replace(cfg, mode="reverse"), spec.config())
+    J_rev, _, _ = jac(runs_rev, True)
+    np.testing.assert_allclose(J_rev, J_inf, rtol=1e-7, atol=1e-12)
