@@ -108,9 +108,13 @@ def test_every_method_runs_the_same_problem(tmp_path, method):
 
 def test_chattering_start_is_brought_back_on_every_plant(tmp_path):
     """Gains 20x too high: on every plant of the batch the valve chatters between its limits
-    (saturated over 85 % of the time). Within 150 evaluations, method gradient cuts every
-    run's RMSE by at least 40 % and lowers every run's saturation, with no divergence and never a NaN.
-    (It does not reach a well-damped loop from there in that budget: issue 12 records it.)"""
+    (saturated over 85 % of the time) and the linearised loop grows. Within 150 evaluations,
+    method gradient (stability-informed: an unstable run's gradient is its stabilising
+    direction) brings every plant's loop back to a stable, unsaturated one with a tenth of the
+    RMSE, with no divergence and never a NaN. (Before the stability-informed gradient it cut
+    the RMSE by about 60 % and left the valve saturated 22 to 71 % of the time.)"""
+    from ehss_jax import stability
+
     text = tune_text("pid", tune_extra="max_evals = 150\ncorners = true\nvalidation_n = 4\n[tune.init]\n"
                                        "kp = 3e4\nki = 3e6\nkd = 30.0\n"
                                        "[tune.bounds]\nkp = [1.0, 1e7]\nki = [1.0, 1e9]\nkd = [1e-3, 1e4]",
@@ -124,18 +128,22 @@ def test_chattering_start_is_brought_back_on_every_plant(tmp_path):
         setup, sids, cids, seed = batch
         g = setup.gains("pid")._replace(**gains)
         m = evaluate("pid", spec.config(), (g, setup.params, setup.scenario, setup.model), sids, cids, seed).metrics
-        return np.asarray(m.diverged), np.asarray(m.rmse_mm), np.asarray(m.sat_frac)
+        row = lambda x, i: jax.tree_util.tree_map(lambda a: a[i] if np.ndim(a) else a, x)
+        growth = [float(stability.loop_growth("pid", *row((g, setup.params, setup.scenario, setup.model), i),
+                                              spec.config())) for i in range(len(sids))]
+        return np.asarray(m.diverged), np.asarray(m.rmse_mm), np.asarray(m.sat_frac), np.asarray(growth)
 
-    _, r0, s0 = per_run({k: cfg.init[k] for k in cfg.gains})
-    assert np.all(s0 > 0.85)  # a known chattering start
+    _, r0, s0, g0 = per_run({k: cfg.init[k] for k in cfg.gains})
+    assert np.all(s0 > 0.85) and np.all(g0 > 1.0 / spec.duration)  # a known chattering, unstable start
     info = run_tune(spec, cfg, tmp_path / "u", log=lambda s: None)
     hist = pd.read_parquet(tmp_path / "u" / "history.parquet")
     assert np.isfinite(hist["train_loss"]).all() and all(np.isfinite(v) for v in info["gains_after"].values())
     assert np.isfinite(hist.loc[hist["kind"] == "gradient", "grad_norm"]).all()
-    d1, r1, s1 = per_run(info["gains_after"])
+    d1, r1, s1, g1 = per_run(info["gains_after"])
     assert not np.any(d1)
-    assert np.all(r1 < 0.6 * r0) and np.all(s1 < s0)
-    assert info["validation_after"] < 0.5 * info["validation_before"]
+    assert np.all(g1 < 1.0 / spec.duration)  # every plant's loop is stable
+    assert np.all(s1 == 0.0) and np.all(r1 < 0.1 * r0)
+    assert info["validation_after"] < 0.05 * info["validation_before"]
 
 
 def test_windowed_sensitivities():

@@ -21,13 +21,17 @@ oscillates, or nearly does, grows like exp(growth * t); its direction is then se
 few runs' chaotic phase and points nowhere useful (benchmarks/RESULTS.md, issue 12). A
 gradient truncated to windows of W samples (``simulate(..., window=W)``) measures how the
 gains change the error over the next W samples from where the loop actually is, which
-for an oscillating loop is mostly "how much damping"; it is biased but informative. So:
+for an oscillating loop is mostly "how much damping"; it is biased but informative. A run that is linearly unstable (it limit-cycles or
+chatters against the valve) has no informative pathwise derivative over any window; with
+``tune.stability`` its derivative is replaced by the direction that stabilises its
+linearised loop (``tune._stabilising``). So:
 
 1. within one window length, BFGS on the windowed gradient field: the first step is the
    normalised gradient times 0.5 (log units, a factor of 1.65), later ones the
    quasi-Newton step (the gains' scales differ by decades), capped at 2 log units;
-2. each step is backtracked (x0.3) on the true, full-horizon loss until it lowers it:
-   a misleading gradient costs forward passes, never progress;
+2. each step is tried at 1, 2 and 4 times its length (up to 2 log units), then
+   backtracked (x0.3), on the true, full-horizon loss until it lowers it: a misleading
+   gradient costs forward passes, never progress;
 3. continuation: when no step helps (a step under 0.02 log units) or a step gains less
    than 10 %, the window grows 5x, up to the whole horizon, where the gradient is the true
    one (and steps down to 1e-4 are tried). A cycle that ends without improving stops the
@@ -187,8 +191,8 @@ def gradient(p: Problem, rng, settings: dict):
                 size = np.linalg.norm(d)
                 if size > delta_max:
                     d *= delta_max / size
-                t, moved = 1.0, False
-                while t * np.linalg.norm(d) >= delta_min:
+                moved = False
+                for t in _ray(np.linalg.norm(d), delta_min, delta_max):
                     cand = p.clip(phi + t * d)
                     if np.array_equal(cand, phi):
                         break  # pinned against the box in this direction
@@ -196,7 +200,6 @@ def gradient(p: Problem, rng, settings: dict):
                     if fc < f:
                         moved = True
                         break
-                    t *= 0.3
                 if not moved:
                     break
                 gain = (f - fc) / max(abs(f), 1e-300)
@@ -218,6 +221,25 @@ def gradient(p: Problem, rng, settings: dict):
                 w = min(w * growth, n)
         if not f < f_cycle:
             return "converged"
+
+
+def _ray(size: float, delta_min: float, delta_max: float):
+    """Step multipliers tried along a direction of length ``size``: 1, then 2 and 4 (up to
+    ``delta_max`` log units), then 0.3, 0.09, ... down to ``delta_min``.
+
+    The longer trials are for a stabilising direction (``tune``'s stability-informed
+    gradient): a loop that limit-cycles often gets worse before it gets better, its error
+    falling only once the step crosses into the stable region (robust_pid: +1.4 % at 0.5 log
+    units, -6 % at 1, -36 % at 2; benchmarks/RESULTS.md).
+    """
+    yield 1.0
+    for t in (2.0, 4.0):
+        if t * size <= delta_max * (1 + 1e-9):
+            yield t
+    t = 0.3
+    while t * size >= delta_min:
+        yield t
+        t *= 0.3
 
 
 def adam(p: Problem, rng, settings: dict):

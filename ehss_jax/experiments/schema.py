@@ -150,6 +150,7 @@ TUNE: dict[str, Key] = {
     "starts": Key(list, doc="gains files or shipped sets whose gains are candidate starts"),
     "plants": Key(list, doc="ehss worst output directories whose found plants train too (on every scenario)"),
     "window_s": Key(float, 0.0, 1e4, lo_open=True, doc="shortest sensitivity window of method gradient [s]"),
+    "stability": Key(bool, doc="method gradient: an unstable run's gradient is its linearised loop's stabilising direction"),
 }
 
 # CLI-only settings, with the same kind of key

@@ -23,7 +23,9 @@ method and its budget. The procedure:
    ``jax.checkpoint``-ed scan), optionally truncated to a sensitivity window (a runtime
    argument, so one compiled program serves every window); non-finite entries zeroed.
    Quantisation passes gradients straight through; |x2| and square roots are smooth or
-   guarded in the model itself.
+   guarded in the model itself. Method gradient with ``stability`` (the default) makes it
+   stability-informed: a run whose frozen linearised loop grows (:mod:`ehss_jax.stability`)
+   takes its stabilising direction instead of its pathwise derivative (:func:`_stabilising`).
 5. Candidate starts (``starts``: gains files or shipped sets): each is evaluated once on
    the training batch, charged to the budget, and the method begins from the best of
    them and ``init``. A BSC design is also a w/FC start, through the nesting (w/FC with
@@ -88,6 +90,7 @@ class TuneConfig:
     budget_s: float | None = None
     max_evals: float | None = None
     window_s: float = 0.1
+    stability: bool = True  # method gradient: stability-informed per-run gradients (make_runs)
     corners: bool = False
     validation_corners: bool = False  # the verdict covers the box's directed corners too
     starts: list = field(default_factory=list)  # [(label, {gain: value})]: candidate starts besides init
@@ -316,9 +319,10 @@ def make_runs(spec: Spec, cfg: TuneConfig, config: SimConfig):
     """
     ctrl = cfg.controller
 
-    def runs(phi, batch, window=None):
+    def runs(phi, batch, window=None, stability=False):
         setup, sids, cids, seed = batch
-        gains = setup.gains(ctrl)._replace(**{n: jnp.exp(phi[i]) for i, n in enumerate(cfg.gains)})
+        gains_of = lambda ph: setup.gains(ctrl)._replace(**{n: jnp.exp(ph[i]) for i, n in enumerate(cfg.gains)})
+        gains = gains_of(phi)
         m = evaluate(ctrl, config, (gains, setup.params, setup.scenario, setup.model), sids, cids, seed,
                      window=window).metrics
         div = m.diverged
@@ -326,22 +330,74 @@ def make_runs(spec: Spec, cfg: TuneConfig, config: SimConfig):
         umax = setup.params.plant.umax
         over = jnp.where(div, 0.0, jnp.log1p(jax.nn.relu(m.u_peak / umax - 1.0)))
         u = jnp.where(div, 0.0, m.u_rms)
+        growth = None
+        if stability:
+            r, over, growth = _stabilising(phi, cfg, setup, config, (r, over))
         base = _aggregate(r, cfg)
         total = base + cfg.effort_weight * jnp.mean(u * u) + cfg.saturation_weight * jnp.mean(over * over)
         aux = {"loss": total, "objective": base, "n_diverged": jnp.sum(div),
                "median_rmse_mm": jnp.nanmedian(jnp.where(div, jnp.nan, m.rmse_mm))}
+        if growth is not None:
+            aux["n_unstable"] = jnp.sum(growth > 1.0 / config.duration)
         return jnp.stack([r, over, u]), aux
 
     return runs
 
 
-def make_loss(spec: Spec, cfg: TuneConfig, config: SimConfig):
+def _stabilising(phi, cfg, setup, config, terms):
+    """The per-run terms with an unstable run's derivative replaced by its stabilising direction.
+
+    A run whose frozen linearised loop grows (:func:`ehss_jax.stability.loop_growth` above
+    1/duration: e-fold or more over the run) limit-cycles or chatters against the valve; its
+    pathwise derivative is that of a chaotic time average and points nowhere useful, while
+    its error is set by the
+    instability (benchmarks/RESULTS.md, issue 12). For such a run each term T keeps its
+    value and takes the derivative ``T * d(growth)/|d(growth)|``: per log unit of gains
+    along the direction that most reduces the growth, the term is credited with its own
+    size. Stable runs keep their (windowed) pathwise derivatives. Values are unchanged,
+    so the loss the line search accepts steps on is the true one.
+    """
+    from .. import stability
+
+    ctrl = cfg.controller
+    b = (setup.gains(ctrl), setup.params, setup.scenario, setup.model)
+    axes = jax.tree_util.tree_map(lambda x: 0 if jnp.ndim(x) else None, b)
+
+    def one(ph, g, p, s, mo):
+        g = g._replace(**{n: jnp.exp(ph[i]) for i, n in enumerate(cfg.gains)})
+        return stability.loop_growth(ctrl, g, p, s, mo, config)
+
+    def growth(ph):
+        return jax.vmap(one, in_axes=(None, *axes))(ph, *b)
+
+    # the direction of each run's growth, normalised per run (held: only its sign and the
+    # growth's own derivative matter). Per gain a tangent in forward mode; with many gains
+    # (reverse mode) one reverse pass per run costs less.
+    ph0 = jax.lax.stop_gradient(phi)
+    if cfg.mode == "forward":
+        J = jax.jacfwd(growth)(ph0)
+    else:
+        J = jax.vmap(jax.grad(one), in_axes=(None, *axes))(ph0, *b)
+    J = jax.lax.stop_gradient(J)
+    norm = jnp.sqrt(jnp.sum(J * J, axis=1)) + jnp.finfo(J.dtype).tiny
+    gr = growth(phi)
+    # a growth below 1/duration amplifies less than e-fold over the run, so it cannot be what sets
+    # the run's error (and a neutral mode, e.g. LuGre's memory at rest, measures about 0)
+    unstable = jax.lax.stop_gradient(gr) > 1.0 / config.duration
+    step = (gr - jax.lax.stop_gradient(gr)) / norm  # value 0; derivative: the unit direction
+    out = tuple(jnp.where(unstable, jax.lax.stop_gradient(T) * (1.0 + step), T) for T in terms)
+    return (*out, jax.lax.stop_gradient(gr))
+
+
+def make_loss(spec: Spec, cfg: TuneConfig, config: SimConfig, stability: bool = False):
     """loss(phi, batch, window=None) -> (loss, aux): phi are the log tuned gains, batch from
-    :func:`make_batch`, window an optional sensitivity window in samples (``simulate``)."""
+    :func:`make_batch`, window an optional sensitivity window in samples (``simulate``).
+    With ``stability`` the value is the same and the derivative is stability-informed
+    (:func:`_stabilising`)."""
     runs = make_runs(spec, cfg, config)
 
     def loss(phi, batch, window=None):
-        _, aux = runs(phi, batch, window)
+        _, aux = runs(phi, batch, window, stability)
         return aux["loss"], aux
 
     return loss
@@ -392,8 +448,9 @@ def _memory(compiled) -> int | None:
 
 
 def _grad_fn(spec: Spec, cfg: TuneConfig, config: SimConfig):
-    """(phi, batch, window) -> (loss, gradient), forward or reverse mode."""
-    loss = make_loss(spec, cfg, config)
+    """(phi, batch, window) -> (loss, gradient), forward or reverse mode; stability-informed
+    for method gradient with ``cfg.stability``."""
+    loss = make_loss(spec, cfg, config, stability=cfg.stability and cfg.method == "gradient")
     if cfg.mode == "forward":
         def fg(phi, batch, window):
             g, aux = jax.jacfwd(loss, has_aux=True)(phi, batch, window)
@@ -409,8 +466,10 @@ def _grad_fn(spec: Spec, cfg: TuneConfig, config: SimConfig):
 def nominal_grad_cost(cfg: TuneConfig) -> float:
     """Forward-pass equivalents charged per gradient: 1 + one per tangent in forward mode;
     in reverse mode the checkpointed forward, its recomputation and the adjoint sweep (about
-    two forward passes) make 4. ``run_tune`` also measures the ratio and reports both."""
-    return 1.0 + len(cfg.gains) if cfg.mode == "forward" else 4.0
+    two forward passes) make 4; the stability analysis of method gradient (``cfg.stability``)
+    is charged one more. ``run_tune`` also measures the ratio and reports both."""
+    base = 1.0 + len(cfg.gains) if cfg.mode == "forward" else 4.0
+    return base + (1.0 if cfg.stability and cfg.method == "gradient" else 0.0)
 
 
 def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print, quiet: bool = False) -> dict:
