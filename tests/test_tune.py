@@ -175,7 +175,8 @@ def test_windowed_sensitivities():
 
 
 def test_tuned_gains_file_round_trips_into_table(tmp_path, capsys):
-    spec, cfg = spec_and_cfg(tune_text("bsc", tune_extra="max_evals = 8"))
+    # the file's round trip does not depend on the method; a derivative-free one compiles no gradient
+    spec, cfg = spec_and_cfg(tune_text("bsc", tune_extra='method = "nelder-mead"\nmax_evals = 8'))
     info = run_tune(spec, cfg, tmp_path / "t", log=lambda s: None)
     gains_file = tmp_path / "t" / "gains.json"
     data = json.loads(gains_file.read_text())
