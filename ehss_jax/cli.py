@@ -92,8 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("tune", help="tune one controller's gains robustly over a batch of plants")
     p.add_argument("spec", metavar="SPEC.toml", help="tune specification (a sweep spec with a [tune] table)")
     p.add_argument("--method", choices=METHODS,
-                   help="gradient (windowed, stability-informed sensitivities, line search on the true loss), adam, nelder-mead, "
-                        "cmaes or random; overrides tune.method (default gradient)")
+                   help="gradient (windowed, stability-informed sensitivities, line search on the true loss), "
+                        "adam, nelder-mead, cmaes or random; overrides tune.method (default gradient)")
     p.add_argument("--budget-s", type=float, metavar="S", help="wall-time budget after compilation [s]; "
                    "overrides tune.budget_s")
     p.add_argument("--max-evals", type=float, metavar="N", help="budget in training-batch evaluations (a gradient "

@@ -21,8 +21,8 @@ oscillates, or nearly does, grows like exp(growth * t); its direction is then se
 few runs' chaotic phase and points nowhere useful (benchmarks/RESULTS.md, issue 12). A
 gradient truncated to windows of W samples (``simulate(..., window=W)``) measures how the
 gains change the error over the next W samples from where the loop actually is, which
-for an oscillating loop is mostly "how much damping"; it is biased but informative. A run that is linearly unstable (it limit-cycles or
-chatters against the valve) has no informative pathwise derivative over any window; with
+for an oscillating loop is mostly "how much damping"; it is biased but informative. A run
+that is linearly unstable (it limit-cycles or chatters against the valve) has no informative pathwise derivative over any window; with
 ``tune.stability`` its derivative is replaced by the direction that stabilises its
 linearised loop (``tune._stabilising``). So:
 

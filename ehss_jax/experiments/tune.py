@@ -321,8 +321,7 @@ def make_runs(spec: Spec, cfg: TuneConfig, config: SimConfig):
 
     def runs(phi, batch, window=None, stability=False):
         setup, sids, cids, seed = batch
-        gains_of = lambda ph: setup.gains(ctrl)._replace(**{n: jnp.exp(ph[i]) for i, n in enumerate(cfg.gains)})
-        gains = gains_of(phi)
+        gains = setup.gains(ctrl)._replace(**{n: jnp.exp(phi[i]) for i, n in enumerate(cfg.gains)})
         m = evaluate(ctrl, config, (gains, setup.params, setup.scenario, setup.model), sids, cids, seed,
                      window=window).metrics
         div = m.diverged
@@ -350,8 +349,7 @@ def _stabilising(phi, cfg, setup, config, terms):
     A run whose frozen linearised loop grows (:func:`ehss_jax.stability.loop_growth` above
     1/duration: e-fold or more over the run) limit-cycles or chatters against the valve; its
     pathwise derivative is that of a chaotic time average and points nowhere useful, while
-    its error is set by the
-    instability (benchmarks/RESULTS.md, issue 12). For such a run each term T keeps its
+    its error is set by the instability (benchmarks/RESULTS.md, issue 12). For such a run each term T keeps its
     value and takes the derivative ``T * d(growth)/|d(growth)|``: per log unit of gains
     along the direction that most reduces the growth, the term is credited with its own
     size. Stable runs keep their (windowed) pathwise derivatives. Values are unchanged,
