@@ -124,13 +124,18 @@ def test_chattering_start_is_brought_back_on_every_plant(tmp_path):
     batch = make_batch(spec, spec.seed, spec.n_samples)
     from ehss_jax.simulate import evaluate
 
+    setup, sids, cids, seed = batch
+    rows = (setup.gains("pid"), setup.params, setup.scenario, setup.model)
+
+    @jax.jit
+    def growth_of(*r):
+        axes = jax.tree_util.tree_map(lambda a: 0 if np.ndim(a) else None, r)
+        return jax.vmap(lambda *x: stability.loop_growth("pid", *x, spec.config()), in_axes=axes)(*r)
+
     def per_run(gains):
-        setup, sids, cids, seed = batch
-        g = setup.gains("pid")._replace(**gains)
-        m = evaluate("pid", spec.config(), (g, setup.params, setup.scenario, setup.model), sids, cids, seed).metrics
-        row = lambda x, i: jax.tree_util.tree_map(lambda a: a[i] if np.ndim(a) else a, x)
-        growth = [float(stability.loop_growth("pid", *row((g, setup.params, setup.scenario, setup.model), i),
-                                              spec.config())) for i in range(len(sids))]
+        g = jax.tree_util.tree_map(jnp.asarray, setup.gains("pid")._replace(**gains))
+        m = evaluate("pid", spec.config(), (g, *rows[1:]), sids, cids, seed).metrics
+        growth = growth_of(g, *rows[1:])
         return np.asarray(m.diverged), np.asarray(m.rmse_mm), np.asarray(m.sat_frac), np.asarray(growth)
 
     _, r0, s0, g0 = per_run({k: cfg.init[k] for k in cfg.gains})

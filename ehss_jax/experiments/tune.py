@@ -370,21 +370,22 @@ def _stabilising(phi, cfg, setup, config, terms):
 
     # the direction of each run's growth, normalised per run (held: only its sign and the
     # growth's own derivative matter). Per gain a tangent in forward mode; with many gains
-    # (reverse mode) one reverse pass per run costs less.
+    # (reverse mode) one reverse pass per run costs less. The growth is evaluated once, here:
+    # the outer derivative needs only J, so it enters as a term linear in phi.
     ph0 = jax.lax.stop_gradient(phi)
     if cfg.mode == "forward":
-        J = jax.jacfwd(growth)(ph0)
+        gr, J = jax.vmap(lambda t: jax.jvp(growth, (ph0,), (t,)), out_axes=(None, 1))(
+            jnp.eye(ph0.shape[0], dtype=ph0.dtype))
     else:
-        J = jax.vmap(jax.grad(one), in_axes=(None, *axes))(ph0, *b)
-    J = jax.lax.stop_gradient(J)
+        gr, J = jax.vmap(jax.value_and_grad(one), in_axes=(None, *axes))(ph0, *b)
+    gr, J = jax.lax.stop_gradient(gr), jax.lax.stop_gradient(J)
     norm = jnp.sqrt(jnp.sum(J * J, axis=1)) + jnp.finfo(J.dtype).tiny
-    gr = growth(phi)
     # a growth below 1/duration amplifies less than e-fold over the run, so it cannot be what sets
     # the run's error (and a neutral mode, e.g. LuGre's memory at rest, measures about 0)
-    unstable = jax.lax.stop_gradient(gr) > 1.0 / config.duration
-    step = (gr - jax.lax.stop_gradient(gr)) / norm  # value 0; derivative: the unit direction
+    unstable = gr > 1.0 / config.duration
+    step = (J @ (phi - ph0)) / norm  # value 0; derivative: the unit direction J/|J|
     out = tuple(jnp.where(unstable, jax.lax.stop_gradient(T) * (1.0 + step), T) for T in terms)
-    return (*out, jax.lax.stop_gradient(gr))
+    return (*out, gr)
 
 
 def make_loss(spec: Spec, cfg: TuneConfig, config: SimConfig, stability: bool = False):
