@@ -296,7 +296,7 @@ def cmd_table(args) -> int:
           f"{', '.join(args.gains) if args.gains else DEFAULT_SET})")
     print(format_table(df))
     print(f"{wall:.1f} s including compilation (15 closed loops x {config.n_steps} samples x "
-          f"{timing['substeps']} substeps; the rows of 'ehss sweep sweeps/paper_table2.toml')")
+          f"{_counts(timing)} substeps; the rows of 'ehss sweep sweeps/paper_table2.toml')")
     if "accuracy" in timing:
         print(_accuracy_line(timing["accuracy"]))
     if args.out:
@@ -308,14 +308,26 @@ def cmd_table(args) -> int:
     return 0
 
 
+def _counts(rec: dict) -> str:
+    """The substep count of a run record, or each controller's where they differ ("pid 2, bsc 6")."""
+    by = rec.get("substeps_by_controller") or {}
+    return ", ".join(f"{c} {n}" for c, n in by.items()) if len(set(by.values())) > 1 else str(rec["substeps"])
+
+
 def _accuracy_line(acc: dict) -> str:
     """One line on the accuracy check: the count, the largest deviation and what was left out."""
     worst = max((v for v in acc["max_dev_um"].values() if v is not None), default=0.0)
     ill = sum(acc["n_ill_conditioned"].values())
     unstable = sum(acc["n_unstable"].values())
     probes = sum(acc["n_probes"].values())
-    verdict = "certified" if acc["certified"] else f"NOT certified: no count up to {acc['substeps']} met it"
-    return (f"substeps auto: {acc['substeps']} ({verdict}; largest position deviation from {acc['reference_factor']}x "
+    counts = _counts(acc)
+    if acc["certified"]:
+        verdict = "certified"
+    else:
+        failed = [c for c, ok in acc.get("certified_by_controller", {}).items() if not ok]
+        verdict = (f"NOT certified{' for ' + ', '.join(failed) if failed else ''}: "
+                   f"no count up to {acc['substeps']} met it")
+    return (f"substeps auto: {counts} ({verdict}; largest position deviation from {acc['reference_factor']}x "
             f"substeps {worst:.3g} um, tolerance {acc['tolerance_um']:g} um, {probes} probes, {ill} ill-conditioned "
             f"and {unstable} unstable left out, {acc['seconds']:.1f} s)")
 
@@ -395,7 +407,7 @@ def cmd_sweep(args) -> int:
     rate = info["variations_per_s"]
     print(f"{info['rows_simulated']} variations simulated ({info['rows_skipped']} already present) in "
           f"{info['wall_s']:.1f} s: {rate:.4g} variations/s, {info['substeps_per_s']:.3g} plant substeps/s at "
-          f"{info['substeps']} substeps")
+          f"{_counts(info)} substeps")
     if info.get("accuracy"):
         print(_accuracy_line(info["accuracy"]))
     if info["complete"]:

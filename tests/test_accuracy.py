@@ -68,11 +68,12 @@ sigma0 = { dist = "loguniform", low = 1e5, high = 1e6 }
 """
 
 
-def _y(spec, n_sub, row=0):
+def _y(spec, n_sub, row=0, ctrl=None):
     """y(t) of one row by the plain jitted single run (not the check's batched path), at n_sub substeps."""
+    ctrl = ctrl or spec.controllers[0]
+    row += spec.controllers.index(ctrl) * spec.rows_per_controller  # the rows are controller-major
     cols = rows(spec, row, row + 1)
-    setup = setup_from_columns({k: v[0] for k, v in cols.items() if isinstance(v[0], float)}, spec.controllers[0])
-    ctrl = spec.controllers[0]
+    setup = setup_from_columns({k: v[0] for k, v in cols.items() if isinstance(v[0], float)}, ctrl)
     cfg = E.SimConfig(duration=spec.duration, rate=spec.rate, substeps=n_sub, precision=spec.precision, record_every=1)
     key = row_key(spec.seed, int(cols["sample_id"][0]), int(cols["scenario_index"][0]))
     res = simulate_jit(ctrl, setup.gains(ctrl), setup.params, setup.scenario, key, cfg, setup.model)
@@ -80,16 +81,21 @@ def _y(spec, n_sub, row=0):
 
 
 def test_auto_picks_more_where_two_substeps_are_not_enough():
-    spec = parse_spec(STIFF)
+    """Each controller gets its own fewest count: on this plant the stiff BSC needs more than 2
+    substeps, the PID does not (measured: 2 and 4)."""
+    spec = parse_spec(STIFF.replace('controllers = ["bsc"]', 'controllers = ["pid", "bsc"]'))
     rec = accuracy.choose_substeps(spec)
-    assert rec["certified"] and rec["substeps"] > 2
-    # the claim, checked independently against 40 substeps by the single-run path
-    y40 = _y(spec, 40)
-    assert 1e6 * np.max(np.abs(_y(spec, 2) - y40)) > 1.0, "2 substeps should really miss 1 um here"
-    assert 1e6 * np.max(np.abs(_y(spec, rec["substeps"]) - y40)) <= 1.0
-    # and a count below the chosen one misses the tolerance against its 8x reference
-    below = [p for p in accuracy.CANDIDATES if p < rec["substeps"]][-1]
-    assert 1e6 * np.max(np.abs(_y(spec, below) - _y(spec, 8 * below))) > 1.0
+    by = rec["substeps_by_controller"]
+    assert rec["certified"] and by["bsc"] > 2 and by["pid"] < by["bsc"] and rec["substeps"] == by["bsc"]
+    for ctrl in ("pid", "bsc"):
+        # the claim, checked independently against 40 substeps by the single-run path
+        y40 = _y(spec, 40, ctrl=ctrl)
+        assert 1e6 * np.max(np.abs(_y(spec, by[ctrl], ctrl=ctrl) - y40)) <= 1.0
+        # and a count below the chosen one misses the tolerance against its 8x reference
+        below = [p for p in accuracy.CANDIDATES if p < by[ctrl]][-1]
+        assert 1e6 * np.max(np.abs(_y(spec, below, ctrl=ctrl) - _y(spec, 8 * below, ctrl=ctrl))) > 1.0
+    assert 1e6 * np.max(np.abs(_y(spec, 2, ctrl="bsc") - _y(spec, 40, ctrl="bsc"))) > 1.0, \
+        "2 substeps should really miss 1 um here"
 
 
 def test_auto_sweep_rows_are_within_the_tolerance_of_40_substeps(tmp_path):
@@ -152,11 +158,33 @@ def test_probes_cover_the_box_corners():
     ('substeps = "auto"\ntolerance_um = 0.0', "tolerance_um"),
     ("substeps = 4\ntolerance_um = 1.0", "tolerance_um"),
     ('substeps = "auto"\nsubsteps_max = 0', "substeps_max"),
+    ("substeps = { bsc = 0 }", r"substeps\.bsc = 0 is out of range"),
+    ("substeps = { pid = 2 }", "substeps: .*missing bsc; not in controllers: pid"),
 ])
 def test_bad_substeps_settings_name_the_field(line, field):
     text = BOX.replace('substeps = "auto"\ntolerance_um = 0.5', line)
     with pytest.raises(SpecError, match=field):
         parse_spec(text)
+
+
+def test_a_table_of_counts_runs_each_controller_at_its_own(tmp_path):
+    """substeps = { pid = 1, bsc = 3 }: each controller's rows equal the plain single run at its
+    count, and each part records its count."""
+    import pyarrow.parquet as pq
+
+    text = (BOX.replace('substeps = "auto"\ntolerance_um = 0.5', "substeps = { pid = 1, bsc = 3 }")
+            .replace('controllers = ["bsc"]', 'controllers = ["pid", "bsc"]').replace("n = 4", "n = 1"))
+    spec = parse_spec(text)
+    info = run_sweep(spec, tmp_path / "d", quiet=True)
+    assert info["substeps_by_controller"] == {"pid": 1, "bsc": 3} and info["substeps"] == 3
+    tr = store.read_trajectories(tmp_path / "d")
+    for part in sorted((tmp_path / "d").glob("part-*.parquet")):
+        meta = json.loads(pq.read_schema(part).metadata[b"ehss"])
+        assert meta["substeps"] == {"pid": 1, "bsc": 3}[meta["controller"]]
+    for ctrl, n in (("pid", 1), ("bsc", 3)):
+        y = tr[tr.controller == ctrl].sort_values("t")["y"].to_numpy()
+        np.testing.assert_allclose(y, _y(spec, n, ctrl=ctrl), rtol=0, atol=1e-12)
+    assert np.max(np.abs(_y(spec, 1, ctrl="bsc") - _y(spec, 3, ctrl="bsc"))) > 1e-9  # the counts differ visibly
 
 
 def test_simulate_reports_its_substeps_and_accuracy(capsys):

@@ -45,8 +45,8 @@ def test_shipped_table_spec_is_the_table():
 def table_runs(tmp_path_factory):
     d = tmp_path_factory.mktemp("t2")
     assert cli.main(["table", "--duration", "2", "--out", str(d / "table.parquet")]) == 0  # substeps auto
-    chosen = json.loads(pq.read_schema(d / "table.parquet").metadata[b"ehss"])["substeps"]
-    # the sweep at the count the table's check chose (the same check on the same rows; run once)
+    chosen = json.loads(pq.read_schema(d / "table.parquet").metadata[b"ehss"])["substeps_by_controller"]
+    # the sweep at the counts the table's check chose (the same check on the same rows; run once)
     spec = load_spec(ROOT / "sweeps" / "paper_table2.toml", overrides={"duration": 2.0, "substeps": chosen})
     run_sweep(spec, d / "paper_table2", quiet=True)
     build_report([d / "paper_table2"], d / "report")
@@ -94,7 +94,7 @@ def test_simulate_uses_the_row_key(table_runs, capsys):
     ds = pd.read_parquet(table_runs / "paper_table2")
     row = ds[(ds.controller == "bsc") & (ds.scenario == "s30_050")].iloc[0]
     # the rows' count (the table's accuracy check ran on all 15; simulate's own would run on this one)
-    n = json.loads(pq.read_schema(table_runs / "table.parquet").metadata[b"ehss"])["substeps"]
+    n = json.loads(pq.read_schema(table_runs / "table.parquet").metadata[b"ehss"])["substeps_by_controller"]["bsc"]
     assert cli.main(["simulate", "--controller", "bsc", "--scenario", "s30_050", "--duration", "2",
                      "--substeps", str(n)]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

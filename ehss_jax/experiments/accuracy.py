@@ -1,9 +1,11 @@
 """The accuracy check behind ``substeps = "auto"``: the fewest plant substeps that meet a tolerance.
 
 Before a sweep runs, a set of probe rows is simulated at a candidate substep count n
-and at 8n. The candidate is accepted when, for every probe of every controller, the
-largest deviation of the position y between the two runs, over the whole run, is at
-most ``tolerance_um``. The candidates are tried from the smallest up.
+and at 8n. Each controller gets its own count: a candidate is accepted for a controller
+when, for every one of its probes, the largest deviation of the position y between the
+two runs, over the whole run, is at most ``tolerance_um``. The candidates are tried from
+the smallest up. (The record's ``substeps`` is the largest of the controllers' counts;
+``substeps_by_controller`` holds each.)
 
 What the check assumes, and how it guards against being fooled:
 
@@ -248,15 +250,20 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
             cache[ctrl, n] = _run(spec, ctrl, probes[ctrl][0], n, devices)
         return cache[ctrl, n]
 
+    # each controller gets its own count: its rows are certified by its own probes, and one
+    # controller's stiff design need not slow the others' rows (sweeps/monte_carlo.toml: 2, 6, 3)
+    if isinstance(candidates, dict):
+        per = {c: tuple(candidates[c]) for c in spec.controllers}
+    else:
+        per = {c: tuple(candidates) for c in spec.controllers}
+    if max_substeps is not None:
+        per = {c: tuple(n for n in v if n <= max_substeps) or (max_substeps,) for c, v in per.items()}
     # an ill-conditioned or unstable probe stays out once found so (see the module docstring)
     excluded = {c: np.zeros(len(probes[c][1]), bool) for c in spec.controllers}
-    report = {}
-    chosen, certified = None, False
-    if max_substeps is not None:
-        candidates = tuple(n for n in candidates if n <= max_substeps) or (max_substeps,)
-    for n in candidates:
-        ok_all, worst_dev = True, {}
-        for ctrl in spec.controllers:
+    report, chosen, certified, worst_dev = {}, {}, {}, {}
+    for ctrl in spec.controllers:
+        certified[ctrl] = False
+        for n in per[ctrl]:
             y_n, div_n = y_at(ctrl, n)
             y_ref, div_ref = y_at(ctrl, REF_FACTOR * n)
             y_pert, _ = y_at(ctrl, REF_FACTOR * n + 1)
@@ -269,15 +276,16 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
             excluded[ctrl] = ~use
             worst_dev[ctrl] = float(dev[use].max()) if use.any() else 0.0
             report[ctrl] = {"dev_um": dev, "spread_um": spread, "unstable": unstable, "ill": ill}
-            if use.any() and worst_dev[ctrl] > tol:
-                ok_all = False
-        if log:
-            log(f"accuracy check: {n} substeps, largest deviation from {REF_FACTOR * n}: " +
-                ", ".join(f"{c} {v:.3g} um" for c, v in worst_dev.items()) + f" (tolerance {tol:g} um)")
-        chosen = n
-        if ok_all:
-            certified = True
-            break
+            chosen[ctrl] = n
+            if log:
+                log(f"accuracy check: {ctrl} at {n} substeps, largest deviation from {REF_FACTOR * n}: "
+                    f"{worst_dev[ctrl]:.3g} um (tolerance {tol:g} um)")
+            if not (use.any() and worst_dev[ctrl] > tol):
+                certified[ctrl] = True
+                break
+        for c in list(cache):  # this controller's runs are no longer needed
+            if c[0] == ctrl:
+                del cache[c]
     probes_out = []
     for ctrl in spec.controllers:
         cols, labels = probes[ctrl]
@@ -289,7 +297,9 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
                 "ill_conditioned": bool(r["ill"][i]), "unstable": bool(r["unstable"][i]),
             })
     return {
-        "substeps": int(chosen), "tolerance_um": float(tol), "certified": certified, "reference_factor": REF_FACTOR,
+        "substeps": max(chosen.values()), "substeps_by_controller": chosen,
+        "tolerance_um": float(tol), "certified": all(certified.values()), "certified_by_controller": certified,
+        "reference_factor": REF_FACTOR,
         "max_dev_um": {c: _json_float(np.max(np.where(~excluded[c], report[c]["dev_um"], 0.0))) for c in spec.controllers},
         "n_probes": {c: len(probes[c][1]) for c in spec.controllers},
         "n_ill_conditioned": {c: int(report[c]["ill"].sum()) for c in spec.controllers},
@@ -304,6 +314,14 @@ def _json_float(x) -> float | None:
     return x if math.isfinite(x) else None
 
 
-def resolved(spec, substeps: int):
-    """A copy of ``spec`` that runs at ``substeps`` (its identity, hash included, unchanged)."""
+def resolved(spec, substeps):
+    """A copy of ``spec`` that runs at ``substeps`` (its identity, hash included, unchanged).
+
+    ``substeps``: one count for every controller, or ``{controller: count}`` (the check's
+    ``substeps_by_controller``), which must name each of the spec's controllers."""
+    if isinstance(substeps, dict):
+        missing = [c for c in spec.controllers if c not in substeps]
+        if missing:
+            raise ValueError(f"substeps by controller: no count for {', '.join(missing)}")
+        return dataclasses.replace(spec, substeps_run={c: int(substeps[c]) for c in spec.controllers})
     return dataclasses.replace(spec, substeps_run=int(substeps))

@@ -105,8 +105,9 @@ SPEC: dict[str, Key] = {
     "duration": Key(float, 0.0, 3600.0, lo_open=True, doc="simulated time [s]"),
     "settle": Key(float, 0.0, doc="metrics ignore samples before this time [s]"),
     "rate": Key(float, 0.0, 1e6, lo_open=True, doc="controller sample rate [Hz]"),
-    "substeps": Key(int, 1, 1000, doc='plant substeps per sample, or "auto" (the default): the fewest that '
-                    "meet tolerance_um (ehss_jax.experiments.accuracy)"),
+    "substeps": Key(int, 1, 1000, doc='plant substeps per sample, or "auto" (the default): each controller\'s '
+                    "fewest that meet tolerance_um (ehss_jax.experiments.accuracy); or a table of counts by "
+                    "controller, e.g. { pid = 2, bsc = 6 }"),
     "tolerance_um": Key(float, 0.0, 1e4, lo_open=True,
                         doc="substeps = \"auto\": largest position deviation from 8x the substeps [um]"),
     "substeps_max": Key(int, 1, 1000, doc="substeps = \"auto\": the largest count the check tries"),

@@ -48,7 +48,9 @@ class Spec:
     tolerance_um: float = 1.0  # the accuracy check's bound on the position deviation [um]
     substeps_max: int | None = None  # the accuracy check tries no count above this
     conditioning: bool = False  # also run every row at one substep more and flag ill-conditioned rows
-    substeps_run: int | None = None  # the count the rows run at, once resolved (not part of the identity)
+    # the count the rows run at once resolved (not part of the identity): one for every controller,
+    # or {controller: count} (the accuracy check chooses each controller's own)
+    substeps_run: int | dict | None = None
     record_every: int = 0  # record a trajectory point every this many samples (0: none)
     chunk_size: int = 4096
     block: int = 2048  # rows computed together in one vector shape (results depend on it at float rounding)
@@ -118,23 +120,41 @@ class Spec:
         """Control samples per run."""
         return int(round(self.duration * self.rate))
 
-    @property
-    def run_substeps(self) -> int:
-        """The substep count the rows run at: the explicit one, or the accuracy check's choice."""
+    def _counts(self):
         n = self.substeps_run if self.substeps_run is not None else self.substeps
         if n == "auto":
             raise RuntimeError("substeps = 'auto' is not resolved yet: run the accuracy check first "
                                "(ehss_jax.experiments.accuracy.choose_substeps, then accuracy.resolved)")
-        return int(n)
+        return n
 
-    def config(self):
-        """The runs' SimConfig; the Stribeck exponent is compiled in when no row can differ from 2."""
+    @property
+    def run_substeps(self) -> int:
+        """The substep count the rows run at: the explicit one, or the accuracy check's choice.
+
+        Where the controllers run at counts of their own, the largest of them
+        (:meth:`substeps_for` gives each controller's)."""
+        n = self._counts()
+        return max(int(n[c]) for c in self.controllers) if isinstance(n, dict) else int(n)
+
+    def substeps_for(self, controller: str) -> int:
+        """The substep count ``controller``'s rows run at."""
+        n = self._counts()
+        return int(n[controller]) if isinstance(n, dict) else int(n)
+
+    @property
+    def substeps_by_controller(self) -> dict:
+        return {c: self.substeps_for(c) for c in self.controllers}
+
+    def config(self, controller: str | None = None):
+        """The runs' SimConfig (``controller``'s substep count; without one, :attr:`run_substeps`);
+        the Stribeck exponent is compiled in when no row can differ from 2."""
         from ..model.params import FrictionParams, SimConfig
 
         varied = {p for _, g in self.blocks for p, _, _ in g} | {p for p, _ in self.dists}
         lam = self.fixed.get("friction.lam", FrictionParams().lam)
         exponent = 2.0 if "friction.lam" not in varied and lam == 2.0 else None
-        return SimConfig(duration=self.duration, rate=self.rate, substeps=self.run_substeps, precision=self.precision,
+        n = self.run_substeps if controller is None else self.substeps_for(controller)
+        return SimConfig(duration=self.duration, rate=self.rate, substeps=n, precision=self.precision,
                          record_every=self.record_every, stribeck_exponent=exponent)
 
 
@@ -319,8 +339,11 @@ def parse_spec(text: str, source: str = "spec", overrides: dict | None = None, b
         if key not in schema.SPEC:
             raise unknown(source, key, schema.SPEC)
     auto = raw.get("substeps") == "auto"
-    if auto:
+    by_controller = raw.get("substeps") if isinstance(raw.get("substeps"), dict) else None
+    if auto or by_controller is not None:
         raw = {k: v for k, v in raw.items() if k != "substeps"}
+    if by_controller is not None:  # {controller: count}: each controller's rows at their own count
+        by_controller = {c: check(f"substeps.{c}", n, schema.SPEC["substeps"]) for c, n in by_controller.items()}
     elif isinstance(raw.get("substeps"), str):
         raise SpecError(f"substeps = {raw['substeps']!r}: allowed \"auto\" or an integer in "
                         f"{schema.allowed(schema.SPEC['substeps'])}")
@@ -340,6 +363,8 @@ def parse_spec(text: str, source: str = "spec", overrides: dict | None = None, b
             setattr(spec, k, values[k])
     if auto:
         spec.substeps = "auto"
+    if by_controller is not None:
+        spec.substeps = by_controller
     for k in ("tolerance_um", "substeps_max"):
         if k in values and spec.substeps != "auto":
             raise SpecError(f"{k} applies to substeps = \"auto\" only (this spec sets substeps = {spec.substeps})")
@@ -372,6 +397,14 @@ def parse_spec(text: str, source: str = "spec", overrides: dict | None = None, b
         if len(set(ctrls)) != len(ctrls):
             raise SpecError("controllers: a controller is listed twice")
         spec.controllers = list(ctrls)
+    if by_controller is not None:
+        unknown_c = [c for c in by_controller if c not in spec.controllers]
+        missing = [c for c in spec.controllers if c not in by_controller]
+        if unknown_c or missing:
+            raise SpecError(f"substeps: a table of counts names each of the spec's controllers "
+                            f"({', '.join(spec.controllers)}) and no other"
+                            + (f"; missing {', '.join(missing)}" if missing else "")
+                            + (f"; not in controllers: {', '.join(unknown_c)}" if unknown_c else ""))
     from .gains import default_gains
 
     gains = {c: GAINS_TYPES[c]()._replace(**default_gains().get(c, {})) for c in CONTROLLER_NAMES}

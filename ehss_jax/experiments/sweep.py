@@ -93,14 +93,14 @@ def compute_chunk(spec: Spec, chunk: Chunk, samples: np.ndarray, shared: set, de
     used = {k: v.astype(dtype) for k, v in params.items()}
     setup = setup_from_columns({k: v[0] if k in shared else v for k, v in used.items()}, chunk.controller)
     batch = (setup.gains(chunk.controller), setup.params, setup.scenario, setup.model)
-    res = run_blocks(chunk.controller, spec.config(), batch,
+    res = run_blocks(chunk.controller, spec.config(chunk.controller), batch,
                      _pad(cols["sample_id"], spec.chunk_size).astype(np.int32),
                      _pad(cols["scenario_index"], spec.chunk_size).astype(np.int32), spec.seed, spec.block, devices)
     metrics = {k: v[:n_real] for k, v in res.metrics._asdict().items()}
     if spec.conditioning:
         # the same rows at one substep more: the same compiled program (the count is a runtime
         # value), with a persistent perturbation of the dynamics far below the accuracy certified
-        twin = run_blocks(chunk.controller, accuracy.resolved(spec, spec.run_substeps + 1).config()
+        twin = run_blocks(chunk.controller, accuracy.resolved(spec, spec.substeps_for(chunk.controller) + 1).config()
                           ._replace(record_every=0), batch,
                           _pad(cols["sample_id"], spec.chunk_size).astype(np.int32),
                           _pad(cols["scenario_index"], spec.chunk_size).astype(np.int32), spec.seed, spec.block,
@@ -203,7 +203,7 @@ def run_sweep(spec: Spec, out_dir: Path | None = None, overwrite: bool = False, 
     acc = None
     if spec.substeps == "auto":
         acc = _accuracy(spec, out_dir, ident, overwrite, devices, log if not quiet else None)
-        spec = accuracy.resolved(spec, acc["substeps"])
+        spec = accuracy.resolved(spec, acc.get("substeps_by_controller") or acc["substeps"])
         ident["accuracy"] = acc
     store.prepare(out_dir, ident, overwrite, clear=process_id == 0)
     tag = f"p{process_id}."
@@ -222,7 +222,7 @@ def run_sweep(spec: Spec, out_dir: Path | None = None, overwrite: bool = False, 
         "schema_version": SCHEMA_VERSION, "name": spec.name, "spec_hash": spec.hash, "spec": spec.text,
         "ehss_jax": __version__, "jax": jax.__version__, "precision": spec.precision, "seed": spec.seed,
         "device_count": len(devices), "platform": devices[0].platform, "process_count": num_processes,
-        "chunk_size": chunk_size, "block": spec.block, "substeps": spec.run_substeps,
+        "chunk_size": chunk_size, "block": spec.block,
         **({"accuracy": {k: v for k, v in acc.items() if k != "probes"}} if acc else {}),
     }
     from tqdm import tqdm
@@ -230,7 +230,7 @@ def run_sweep(spec: Spec, out_dir: Path | None = None, overwrite: bool = False, 
     bar = tqdm(total=rows_mine, initial=rows_done, unit="var", disable=quiet or not sys.stderr.isatty(),
                dynamic_ncols=True, desc=spec.name, smoothing=0.1)
     t0 = time.perf_counter()
-    compile_s, sim_rows, interrupted = {}, 0, False
+    compile_s, sim_rows, substeps_done, interrupted = {}, 0, 0, False
     with _Interrupt() as intr:
         for c in todo:
             tc = time.perf_counter()
@@ -240,9 +240,10 @@ def run_sweep(spec: Spec, out_dir: Path | None = None, overwrite: bool = False, 
                 compile_s[c.controller] = time.perf_counter() - tc  # first chunk: compile + run
             if traj is not None:  # before the part: a part present means its trajectories are too
                 store.write_trajectories(out_dir, c.index, trajectory_table(cols, traj, spec), tag)
-            table = _arrow_table(cols, used, metrics, n_real, meta_common, c)
+            table = _arrow_table(cols, used, metrics, n_real, meta_common, c, spec.substeps_for(c.controller))
             store.write_part(out_dir, c.index, table, tag)
             sim_rows += n_real
+            substeps_done += n_real * spec.substeps_for(c.controller)
             bar.update(n_real)
             if intr.hit:
                 interrupted = True
@@ -255,14 +256,15 @@ def run_sweep(spec: Spec, out_dir: Path | None = None, overwrite: bool = False, 
         "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "wall_s": round(wall, 2), "rows_simulated": sim_rows, "process_id": process_id,
         "ehss_jax": __version__, "jax": jax.__version__, "devices": len(devices)})
-    steps = spec.n_steps * spec.run_substeps
+    steps = spec.n_steps * (substeps_done / sim_rows if sim_rows else spec.run_substeps)
     return {
         "out_dir": str(out_dir), "rows": spec.n_rows, "rows_simulated": sim_rows, "rows_skipped": rows_done,
         "chunks": len(chunks), "chunks_this_process": len(mine), "wall_s": wall,
         "variations_per_s": sim_rows / wall if wall > 0 and sim_rows else float("nan"),
         "substeps_per_s": sim_rows * steps / wall if wall > 0 and sim_rows else float("nan"),
         "first_chunk_s": compile_s, "complete": manifest["complete"], "interrupted": interrupted,
-        "devices": len(devices), "substeps": spec.run_substeps, "accuracy": acc,
+        "devices": len(devices), "substeps": spec.run_substeps, "substeps_by_controller": spec.substeps_by_controller,
+        "accuracy": acc,
     }
 
 
@@ -281,9 +283,12 @@ def _accuracy(spec: Spec, out_dir: Path, ident: dict, overwrite: bool, devices, 
         existing.get("spec_hash") == ident["spec_hash"] else None
     if resuming:
         kept = existing["accuracy"]
-        rec = accuracy.choose_substeps(spec, worst=worst, devices=devices, log=log, candidates=(kept["substeps"],))
+        by = kept.get("substeps_by_controller") or {c: kept["substeps"] for c in spec.controllers}
+        rec = accuracy.choose_substeps(spec, worst=worst, devices=devices, log=log,
+                                       candidates={c: (by[c],) for c in spec.controllers})
         if not rec["certified"] and kept["certified"]:
-            msg = (f"note: the dataset's {kept['substeps']} substeps no longer meet {spec.tolerance_um:g} um on its worst "
+            counts = ", ".join(f"{c} {n}" for c, n in by.items())
+            msg = (f"note: the dataset's substeps ({counts}) no longer meet {spec.tolerance_um:g} um on its worst "
                    f"rows (largest deviation {max(v or 0 for v in rec['max_dev_um'].values()):.3g} um); resuming "
                    "at that count anyway; rerun with --overwrite to choose again")
             print(msg, file=sys.stderr)
@@ -291,7 +296,7 @@ def _accuracy(spec: Spec, out_dir: Path, ident: dict, overwrite: bool, devices, 
     return accuracy.choose_substeps(spec, worst=worst, devices=devices, log=log)
 
 
-def _arrow_table(cols, used, metrics, n_real, meta_common, chunk: Chunk) -> pa.Table:
+def _arrow_table(cols, used, metrics, n_real, meta_common, chunk: Chunk, substeps: int) -> pa.Table:
     arrays = {
         "variation_id": pa.array(cols["variation_id"], pa.int64()),
         "sample_id": pa.array(cols["sample_id"], pa.int64()),
@@ -308,7 +313,8 @@ def _arrow_table(cols, used, metrics, n_real, meta_common, chunk: Chunk) -> pa.T
         arrays[k] = pa.array(v.astype(bool), pa.bool_()) if k in ("diverged", "theta_at_bound", "ill_conditioned") \
             else pa.array(v.astype(np.float64), pa.float64())
     table = pa.table(arrays)
-    meta = {**meta_common, "chunk": chunk.index, "controller": chunk.controller, "rows": [chunk.start, chunk.stop]}
+    meta = {**meta_common, "chunk": chunk.index, "controller": chunk.controller, "rows": [chunk.start, chunk.stop],
+            "substeps": substeps}
     return table.replace_schema_metadata({b"ehss": json.dumps(meta).encode()})
 
 

@@ -67,7 +67,7 @@ def run_spec_table(spec: Spec, devices=None, trajectories: bool = False):
     check = None
     if spec.substeps == "auto":
         check = accuracy.choose_substeps(spec, devices=devices)
-        spec = accuracy.resolved(spec, check["substeps"])
+        spec = accuracy.resolved(spec, check["substeps_by_controller"])
     samples, shared = plant_samples(spec), shared_columns(spec)
     frames, trajs = [], []
     for c in plan_chunks(spec, spec.chunk_size):
@@ -79,6 +79,7 @@ def run_spec_table(spec: Spec, devices=None, trajectories: bool = False):
     df = pd.concat(frames, ignore_index=True)
     df["diverged"] = df["diverged"].astype(bool)
     df.attrs["substeps"] = spec.run_substeps
+    df.attrs["substeps_by_controller"] = spec.substeps_by_controller
     if check is not None:
         df.attrs["accuracy"] = check
     return df, (pd.concat(trajs, ignore_index=True) if trajs else None)
@@ -120,7 +121,8 @@ def run_table(setup: Setup, config: SimConfig = SimConfig(), seed: int = 0, subs
     # one device: a row's value does not depend on where its block runs, and 15 rows do not repay
     # compiling each controller's block program once more per device
     df, _ = run_spec_table(table_spec(setup, config, seed, substeps=substeps, tolerance_um=tolerance_um), devices=jax.local_devices()[:1])
-    info = {"wall_s": time.perf_counter() - t0, "substeps": df.attrs["substeps"]}
+    info = {"wall_s": time.perf_counter() - t0, "substeps": df.attrs["substeps"],
+            "substeps_by_controller": df.attrs["substeps_by_controller"]}
     if "accuracy" in df.attrs:
         info["accuracy"] = {k: v for k, v in df.attrs["accuracy"].items() if k != "probes"}
     return paper_columns(df), info

@@ -158,7 +158,7 @@ class Climb:
         self.dtype = np.float64 if spec.precision == "float64" else np.float32
         n_steps = spec.n_steps
         ck = divisor_near(n_steps, math.sqrt(n_steps))
-        self.config = spec.config()._replace(checkpoint_every=ck)
+        self.config = spec.config(controller)._replace(checkpoint_every=ck)
         self.temps = templates(spec, controller)
 
         def rmse(u, scen_cols, sids, cids, seed, window):
@@ -326,8 +326,9 @@ def run_worst(spec: Spec, controllers=None, dataset=None, n_starts: int = 24, st
     df = read_dataset(dataset, spec, box) if dataset is not None else None
     if spec.substeps == "auto":  # the dataset's own count, so found and sampled are computed alike
         acc = df.attrs.get("accuracy") if df is not None else None
-        n_sub = acc["substeps"] if acc else accuracy.choose_substeps(spec, log=None if quiet else log)["substeps"]
-        spec = accuracy.resolved(spec, n_sub)
+        if not acc:
+            acc = accuracy.choose_substeps(spec, log=None if quiet else log)
+        spec = accuracy.resolved(spec, acc.get("substeps_by_controller") or acc["substeps"])
     n_scen = len(spec.scenarios)
     first_free = spec.n_samples * spec.n_grid  # sample ids after the spec's own: noise of their own
     dtype = np.float64 if spec.precision == "float64" else np.float32
@@ -445,7 +446,8 @@ def run_worst(spec: Spec, controllers=None, dataset=None, n_starts: int = 24, st
     out_dir = Path(out_dir) if out_dir else Path("results") / "worst" / spec.name
     out_dir.mkdir(parents=True, exist_ok=True)
     meta = {"kind": "worst_case", "spec": spec.text, "spec_name": spec.name, "spec_hash": spec.hash,
-            "substeps": spec.run_substeps, "precision": spec.precision, "dataset": str(dataset) if dataset else None,
+            "substeps": spec.run_substeps, "substeps_by_controller": spec.substeps_by_controller,
+            "precision": spec.precision, "dataset": str(dataset) if dataset else None,
             "box": {p: [float(box.lo[j]), float(box.hi[j]), "log" if box.log[j] else "linear"]
                     for j, p in enumerate(box.paths)},
             "ehss_jax": __version__, "jax": jax.__version__, "date": datetime.date.today().isoformat()}
@@ -471,7 +473,7 @@ def _json_default(x):
 
 def _run(spec: Spec, ctrl: str, cols: dict, sids, scen, record_every: int = 0) -> dict:
     """Rows through the plain engine (the sweep's block program), numpy out."""
-    config = spec.config()._replace(record_every=record_every)
+    config = spec.config(ctrl)._replace(record_every=record_every)
     setup = setup_from_columns({k: np.asarray(v) for k, v in cols.items()}, ctrl)
     batch = (setup.gains(ctrl), setup.params, setup.scenario, setup.model)
     res = run_blocks(ctrl, config, batch, np.asarray(sids, np.int32), np.asarray(scen, np.int32), spec.seed,

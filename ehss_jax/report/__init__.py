@@ -31,6 +31,12 @@ class ReportError(ValueError):
     """An input is not a dataset or tuning result this report understands (exit 2)."""
 
 
+def _substeps_text(rec: dict) -> str:
+    """A record's substep count, or each controller's where they differ."""
+    by = rec.get("substeps_by_controller") or {}
+    return ", ".join(f"{c} {n}" for c, n in by.items()) if len(set(by.values())) > 1 else str(rec.get("substeps"))
+
+
 def classify(path: Path) -> tuple[str, dict]:
     """('sweep', identity), ('tune', summary), ('worst', summary) or ('identify', identified.json);
     raises :class:`ReportError` otherwise."""
@@ -419,7 +425,7 @@ def _worst_section(worsts: list, out: Path) -> str:
                             f"worst_{key}.png", out)
         f2 = fig.box_positions(found, s["box"], "found plants in the box (marker size: RMSE)", f"worst_box_{key}.png", out)
         parts.append(f"<h3>{_e(s.get('spec_name'))} ({_e(path)})</h3><p>spec hash {_e(s.get('spec_hash'))}, "
-                     f"{_e(s.get('precision'))}, {_e(s.get('substeps'))} substeps"
+                     f"{_e(s.get('precision'))}, {_e(_substeps_text(s))} substeps"
                      + (f", starts from dataset <code>{_e(s['dataset'])}</code>" if s.get("dataset") else "")
                      + f", {_e(s.get('date'))}.</p>" + _table(pd.DataFrame(rows), f"worst_{key}")
                      + _img(f1, f1) + _img(f2, f2))
