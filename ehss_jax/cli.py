@@ -76,7 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("spec", nargs="?", default=DEFAULT_SPEC, metavar="SPEC.toml",
                    help=f"sweep specification (default {DEFAULT_SPEC})")
     p.add_argument("--out", metavar="DIR", help="dataset directory (default results/<name>/)")
-    p.add_argument("--overwrite", action="store_true", help="replace a different dataset in the output directory")
+    p.add_argument("--overwrite", action="store_true", help="replace the dataset in the output directory: a different one, or this spec's own "
+                   "(then substeps auto chooses again, with the old rows' worst among its probes)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--chunk-size", type=int, help="rows per compiled batch (overrides the spec)")
     p.add_argument("--gains", metavar="FILE.json|robust|nominal", action="append", default=[],

@@ -134,6 +134,12 @@ def test_the_choice_is_recorded_and_a_resume_keeps_it(tmp_path, capsys):
     assert again["substeps"] == acc["substeps"]
     worst = [q for q in again["resume_check"]["n_probes"].values()][0]
     assert worst > acc["n_probes"]["bsc"]  # the dataset's worst rows joined the probes
+    # a rerun with --overwrite chooses again, the old rows' worst among the probes, and rewrites the rows
+    before = (tmp_path / "d" / "part-000000.parquet").stat().st_mtime_ns
+    assert cli.main(["sweep", str(p), "--out", str(tmp_path / "d"), "--quiet", "--overwrite"]) == 0
+    fresh = json.loads((tmp_path / "d" / "_dataset.json").read_text())["accuracy"]
+    assert "resume_check" not in fresh and fresh["n_probes"]["bsc"] == worst
+    assert (tmp_path / "d" / "part-000000.parquet").stat().st_mtime_ns != before
 
 
 def test_probes_cover_the_box_corners():

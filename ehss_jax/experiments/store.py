@@ -131,9 +131,10 @@ def read_identity(out_dir: Path) -> dict | None:
 def prepare(out_dir: Path, identity: dict, overwrite: bool, clear: bool = True) -> None:
     """Make ``out_dir`` ready for a run of the dataset described by ``identity``.
 
-    A directory holding the same dataset (same spec hash and chunk size) is resumed.
-    A different one is refused unless ``overwrite``, which removes its parts first
-    (only where ``clear``: in a multi-process run only process 0 clears).
+    A directory holding the same dataset (same spec hash and chunk size) is resumed,
+    unless ``overwrite``. A different one is refused unless ``overwrite``. ``overwrite``
+    removes the parts first, whichever dataset they belong to (only where ``clear``: in a
+    multi-process run only process 0 clears).
 
     Raises:
         DatasetMismatch: with a message saying what differs.
@@ -143,7 +144,7 @@ def prepare(out_dir: Path, identity: dict, overwrite: bool, clear: bool = True) 
     if existing is not None or leftovers:
         same = existing is not None and existing.get("spec_hash") == identity["spec_hash"] and \
             existing.get("chunk_size") == identity["chunk_size"]
-        if not same:
+        if not same or overwrite:
             if not overwrite:
                 if existing is None:
                     why = "it holds part files but no _dataset.json"

@@ -277,7 +277,7 @@ def _accuracy(spec: Spec, out_dir: Path, ident: dict, overwrite: bool, devices, 
     ``overwrite``, chooses the count, with the old dataset's worst rows among the probes.
     """
     existing = store.read_identity(out_dir)
-    resuming = existing is not None and existing.get("spec_hash") == ident["spec_hash"] and \
+    resuming = not overwrite and existing is not None and existing.get("spec_hash") == ident["spec_hash"] and \
         existing.get("chunk_size") == ident["chunk_size"] and "accuracy" in existing
     worst = accuracy.worst_rows(out_dir, spec) if existing is not None and \
         existing.get("spec_hash") == ident["spec_hash"] else None
