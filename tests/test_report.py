@@ -79,7 +79,11 @@ def report(tmp_path_factory):
         run_sweep(parse_spec(SWEEP.format(kind=kind, body=body)), d / kind, quiet=True, devices=ONE)
     tune_spec = parse_spec(SWEEP.format(kind="tune", body=MC).replace('["pid", "bsc", "wfc"]', '["pid"]')
                            + '[tune]\ngains = ["kp", "ki"]\nmax_evals = 6\nvalidation_n = 2\n')
-    run_tune(tune_spec, tune_config(tune_spec), d / "tune", log=lambda s: None)
+    # derivative-free methods: the report reads any method's files alike (tests/test_tune.py
+    # checks that), and a gradient would cost its compile here for nothing the page shows
+    cfg_n = tune_config(tune_spec)
+    cfg_n.method = "nelder-mead"
+    run_tune(tune_spec, cfg_n, d / "tune", log=lambda s: None)
     cfg_r = tune_config(tune_spec)
     cfg_r.method = "random"  # a second method on the same problem: the comparison figure
     run_tune(tune_spec, cfg_r, d / "tune_random", log=lambda s: None)

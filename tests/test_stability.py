@@ -176,8 +176,17 @@ max_evals = 10
                                        atol=1e-9)
     assert 1 <= n_unstable < len(batch[1])  # at these gains the heavy plants' loops grow, the light ones' do not
     # reverse mode (w/FC's specs) takes each run's direction by one reverse pass per run: the same
+    # directions. All of the mode's own code is in _stabilising, so it is compared there alone
+    # (unit terms: an unstable run's derivative is its direction, a stable run's zero).
     import dataclasses
 
-    runs_rev = make_runs(spec, dataclasses.replace(cfg, mode="reverse"), spec.config())
-    J_rev, _, _ = jac(runs_rev, True)
-    np.testing.assert_allclose(J_rev, J_inf, rtol=1e-7, atol=1e-12)
+    from ehss_jax.experiments.tune import _stabilising
+
+    ones = jnp.ones(len(batch[1]))
+
+    def directions(c):
+        return np.asarray(jax.jit(jax.jacfwd(lambda p: _stabilising(p, c, setup, config, (ones, ones))[0]))(phi))
+
+    d_fwd = directions(cfg)
+    assert np.count_nonzero(np.linalg.norm(d_fwd, axis=1) > 0.99) == n_unstable
+    np.testing.assert_allclose(directions(dataclasses.replace(cfg, mode="reverse")), d_fwd, rtol=1e-7, atol=1e-12)
