@@ -42,12 +42,13 @@ def main(argv=None):
     # rows then round unlike the dataset's blocks of 2560, which does not matter for n against 8n)
     spec = dataclasses.replace(spec, chunk_size=n_plants, block=n_plants // 2)
     rec = accuracy.choose_substeps(spec)
-    n = rec["substeps"]
-    spec = accuracy.resolved(spec, n)
+    by = rec["substeps_by_controller"]  # each controller at its own count, as the sweep runs it
+    spec = accuracy.resolved(spec, by)
     samples, shared = plant_samples(spec), shared_columns(spec)
     frames = {}
-    for count in (n, accuracy.REF_FACTOR * n):
-        s = accuracy.resolved(spec, count)
+    for factor in (1, accuracy.REF_FACTOR):
+        count = ", ".join(f"{c} {factor * k}" for c, k in by.items())
+        s = accuracy.resolved(spec, {c: factor * k for c, k in by.items()})
         t0 = time.perf_counter()
         parts = []
         for c in plan_chunks(s, s.chunk_size):
@@ -58,14 +59,16 @@ def main(argv=None):
             keep = (cols["sample_id"] < n_plants)
             parts.append(pd.DataFrame({"variation_id": cols["variation_id"][keep], "controller": cols["controller"][keep],
                                        "rmse_mm": metrics["rmse_mm"][keep], "diverged": metrics["diverged"][keep]}))
-        frames[count] = pd.concat(parts).set_index("variation_id").sort_index()
-        print(f"{count} substeps: {len(frames[count])} rows in {time.perf_counter() - t0:.1f} s", flush=True)
-    a, b = frames[n], frames[accuracy.REF_FACTOR * n]
+        frames[factor] = pd.concat(parts).set_index("variation_id").sort_index()
+        print(f"{count} substeps: {len(frames[factor])} rows in {time.perf_counter() - t0:.1f} s", flush=True)
+    a, b = frames[1], frames[accuracy.REF_FACTOR]
+    n = ", ".join(f"{c} {k}" for c, k in by.items())
+    n8 = ", ".join(f"{c} {accuracy.REF_FACTOR * k}" for c, k in by.items())
     lines = [f"\n## Bench-sensor rows at the auto count against 8x ({datetime.date.today().isoformat()}, "
              f"`python benchmarks/bench_rows.py {n_plants}`)\n",
              f"sweeps/monte_carlo.toml, first {n_plants} plants x 5 scenarios, float32, bench sensors, blocks of "
              f"{n_plants // 2}: {n} substeps "
-             f"(the check's choice, certified={rec['certified']}) against {accuracy.REF_FACTOR * n}.", "",
+             f"(the check's choice, certified={rec['certified']}) against {n8}.", "",
              "| controller | rows | both finite | median rel. RMSE difference | p99 | within max(1 um, 1 %) | "
              "diverged in one only |", "|---|---|---|---|---|---|---|"]
     for ctrl in spec.controllers:
