@@ -281,6 +281,7 @@ def cmd_table(args) -> int:
     import jax
 
     from ._version import __version__
+    from .experiments.spec import substeps_text
     from .experiments.table import format_table, ordering, run_table, write_parquet
 
     setup = _setup_from(args)
@@ -297,7 +298,7 @@ def cmd_table(args) -> int:
           f"{', '.join(args.gains) if args.gains else DEFAULT_SET})")
     print(format_table(df))
     print(f"{wall:.1f} s including compilation (15 closed loops x {config.n_steps} samples x "
-          f"{_counts(timing)} substeps; the rows of 'ehss sweep sweeps/paper_table2.toml')")
+          f"{substeps_text(timing)} substeps; the rows of 'ehss sweep sweeps/paper_table2.toml')")
     if "accuracy" in timing:
         print(_accuracy_line(timing["accuracy"]))
     if args.out:
@@ -309,19 +310,15 @@ def cmd_table(args) -> int:
     return 0
 
 
-def _counts(rec: dict) -> str:
-    """The substep count of a run record, or each controller's where they differ ("pid 2, bsc 6")."""
-    by = rec.get("substeps_by_controller") or {}
-    return ", ".join(f"{c} {n}" for c, n in by.items()) if len(set(by.values())) > 1 else str(rec["substeps"])
-
-
 def _accuracy_line(acc: dict) -> str:
     """One line on the accuracy check: the count, the largest deviation and what was left out."""
+    from .experiments.spec import substeps_text
+
     worst = max((v for v in acc["max_dev_um"].values() if v is not None), default=0.0)
     ill = sum(acc["n_ill_conditioned"].values())
     unstable = sum(acc["n_unstable"].values())
     probes = sum(acc["n_probes"].values())
-    counts = _counts(acc)
+    counts = substeps_text(acc)
     if acc["certified"]:
         verdict = "certified"
     else:
@@ -384,6 +381,7 @@ def cmd_sweep(args) -> int:
                                    process_id=args.process_id, local_device_ids=None)
     n_dev = len(jax.local_devices())
     from .experiments import store
+    from .experiments.spec import substeps_text
     from .experiments.sweep import check_fit, default_out_dir, run_sweep, summarize
 
     try:
@@ -408,7 +406,7 @@ def cmd_sweep(args) -> int:
     rate = info["variations_per_s"]
     print(f"{info['rows_simulated']} variations simulated ({info['rows_skipped']} already present) in "
           f"{info['wall_s']:.1f} s: {rate:.4g} variations/s, {info['substeps_per_s']:.3g} plant substeps/s at "
-          f"{_counts(info)} substeps")
+          f"{substeps_text(info)} substeps")
     if info.get("accuracy"):
         print(_accuracy_line(info["accuracy"]))
     if info["complete"]:

@@ -49,7 +49,6 @@ from .model.references import reference
 from .simulate import control_sample, dtype_of
 
 
-
 def _loop(controller, gains, params: Params, scenario: Scenario, model: Model, config: SimConfig):
     """(sample map, x0-like loop state): ``f(X, t) -> X`` with ``X = (x, cs, ym_prev, vf, u_prev)``."""
     ctrl = CONTROLLERS[controller]

@@ -158,6 +158,13 @@ class Spec:
                          record_every=self.record_every, stribeck_exponent=exponent)
 
 
+def substeps_text(rec: dict) -> str:
+    """A record's substep count (``substeps``), or each controller's where they differ
+    (``substeps_by_controller``: "pid 2, bsc 6")."""
+    by = rec.get("substeps_by_controller") or {}
+    return ", ".join(f"{c} {n}" for c, n in by.items()) if len(set(by.values())) > 1 else str(rec.get("substeps"))
+
+
 # --- parsing ---------------------------------------------------------------------
 
 

@@ -38,7 +38,7 @@ from .._version import __version__
 from . import accuracy, store
 from ..model.metrics import Metrics
 from ..simulate import TRAJ_FIELDS, run_blocks
-from .spec import SCHEMA_VERSION, Spec
+from .spec import SCHEMA_VERSION, Spec, substeps_text
 from .variations import column_names, plant_samples, rows, setup_from_columns, shared_columns
 
 METRIC_COLUMNS = tuple(Metrics._fields)
@@ -256,12 +256,11 @@ def run_sweep(spec: Spec, out_dir: Path | None = None, overwrite: bool = False, 
         "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "wall_s": round(wall, 2), "rows_simulated": sim_rows, "process_id": process_id,
         "ehss_jax": __version__, "jax": jax.__version__, "devices": len(devices)})
-    steps = spec.n_steps * (substeps_done / sim_rows if sim_rows else spec.run_substeps)
     return {
         "out_dir": str(out_dir), "rows": spec.n_rows, "rows_simulated": sim_rows, "rows_skipped": rows_done,
         "chunks": len(chunks), "chunks_this_process": len(mine), "wall_s": wall,
         "variations_per_s": sim_rows / wall if wall > 0 and sim_rows else float("nan"),
-        "substeps_per_s": sim_rows * steps / wall if wall > 0 and sim_rows else float("nan"),
+        "substeps_per_s": spec.n_steps * substeps_done / wall if wall > 0 and sim_rows else float("nan"),
         "first_chunk_s": compile_s, "complete": manifest["complete"], "interrupted": interrupted,
         "devices": len(devices), "substeps": spec.run_substeps, "substeps_by_controller": spec.substeps_by_controller,
         "accuracy": acc,
@@ -287,7 +286,7 @@ def _accuracy(spec: Spec, out_dir: Path, ident: dict, overwrite: bool, devices, 
         rec = accuracy.choose_substeps(spec, worst=worst, devices=devices, log=log,
                                        candidates={c: (by[c],) for c in spec.controllers})
         if not rec["certified"] and kept["certified"]:
-            counts = ", ".join(f"{c} {n}" for c, n in by.items())
+            counts = substeps_text({"substeps": kept["substeps"], "substeps_by_controller": by})
             msg = (f"note: the dataset's substeps ({counts}) no longer meet {spec.tolerance_um:g} um on its worst "
                    f"rows (largest deviation {max(v or 0 for v in rec['max_dev_um'].values()):.3g} um); resuming "
                    "at that count anyway; rerun with --overwrite to choose again")

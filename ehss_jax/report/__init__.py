@@ -21,7 +21,7 @@ import numpy as np
 import pandas as pd
 
 from ..model.controllers import LABELS
-from ..experiments.spec import SCHEMA_VERSION
+from ..experiments.spec import SCHEMA_VERSION, substeps_text
 from . import _figures as fig
 
 REQUIRED_COLUMNS = ("variation_id", "sample_id", "controller", "scenario", "rmse_mm", "diverged")
@@ -29,12 +29,6 @@ REQUIRED_COLUMNS = ("variation_id", "sample_id", "controller", "scenario", "rmse
 
 class ReportError(ValueError):
     """An input is not a dataset or tuning result this report understands (exit 2)."""
-
-
-def _substeps_text(rec: dict) -> str:
-    """A record's substep count, or each controller's where they differ."""
-    by = rec.get("substeps_by_controller") or {}
-    return ", ".join(f"{c} {n}" for c, n in by.items()) if len(set(by.values())) > 1 else str(rec.get("substeps"))
 
 
 def classify(path: Path) -> tuple[str, dict]:
@@ -425,7 +419,7 @@ def _worst_section(worsts: list, out: Path) -> str:
                             f"worst_{key}.png", out)
         f2 = fig.box_positions(found, s["box"], "found plants in the box (marker size: RMSE)", f"worst_box_{key}.png", out)
         parts.append(f"<h3>{_e(s.get('spec_name'))} ({_e(path)})</h3><p>spec hash {_e(s.get('spec_hash'))}, "
-                     f"{_e(s.get('precision'))}, {_e(_substeps_text(s))} substeps"
+                     f"{_e(s.get('precision'))}, {_e(substeps_text(s))} substeps"
                      + (f", starts from dataset <code>{_e(s['dataset'])}</code>" if s.get("dataset") else "")
                      + f", {_e(s.get('date'))}.</p>" + _table(pd.DataFrame(rows), f"worst_{key}")
                      + _img(f1, f1) + _img(f2, f2))
