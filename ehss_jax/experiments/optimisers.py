@@ -27,11 +27,15 @@ that is linearly unstable (it limit-cycles or chatters against the valve) has no
 linearised loop (``tune._stabilising``). So:
 
 1. within one window length, BFGS on the windowed gradient field: the first step is the
-   normalised gradient times 0.5 (log units, a factor of 1.65), later ones the
-   quasi-Newton step (the gains' scales differ by decades), capped at 2 log units;
+   normalised gradient times 0.5 log units (a factor of 1.65; after the first accepted step,
+   twice the last accepted step's length, if shorter), later ones the
+   quasi-Newton step (the gains' scales differ by decades; the first curvature pair also
+   rescales the initial guess), capped at 2 log units;
 2. each step is tried at 1, 2 and 4 times its length (up to 2 log units), then
-   backtracked (x0.3), on the true, full-horizon loss until it lowers it: a misleading
-   gradient costs forward passes, never progress;
+   backtracked (quadratic interpolation, :func:`_search`), on the true, full-horizon loss
+   until it lowers it: a misleading gradient costs forward passes, never progress; a step
+   accepted at its full length is doubled while that lowers the loss further (a forward
+   pass is 1/3 to 1/8 of a gradient);
 3. continuation: when no step helps (a step under 0.02 log units) or a step gains less
    than 10 %, the window grows 5x, up to the whole horizon, where the gradient is the true
    one (and steps down to 1e-4 are tried). A cycle that ends without improving stops the
@@ -73,6 +77,8 @@ class Problem:
         lo, hi: the box in log-gain space.
         phi0: the start.
         grad_cost: forward-pass equivalents charged per gradient evaluation.
+        grad_cost_of: optional ``phi -> cost``, where the price varies (a gradient from part of
+            the batch costs that part of a whole one).
         runs: closed loops in one evaluation of the training batch.
         budget_s, max_evals: the budget (None: unbounded; one of them must be set).
         on_checkpoint: called with the problem every ``checkpoint_every_s`` seconds
@@ -88,6 +94,7 @@ class Problem:
     runs: int
     budget_s: float | None = None
     max_evals: float | None = None
+    grad_cost_of: object = None  # phi -> the price of the gradient there, where it varies (else grad_cost)
     starts: list = field(default_factory=list)  # further candidate starts (log gains) besides phi0
     on_checkpoint: object = None
     checkpoint_every_s: float | None = None
@@ -102,6 +109,7 @@ class Problem:
     start_losses: list = field(default_factory=list)
     t0: float = 0.0
     _start_value: tuple | None = None
+    _recent: dict = field(default_factory=dict)  # phi bytes -> training loss, the latest evaluations
     _next_ck_s: float = 0.0
     _next_ck_e: float = 0.0
 
@@ -143,24 +151,34 @@ class Problem:
         return value
 
     def value(self, phi) -> float:
-        """The training loss at ``phi`` (clipped to the box); one evaluation."""
+        """The training loss at ``phi`` (clipped to the box); one evaluation, unless ``phi``
+        was evaluated lately (the loss is deterministic: nothing is computed or charged)."""
         phi = self.clip(phi)
         if self._start_value is not None and np.array_equal(phi, self._start_value[0]):
             return self._start_value[1]  # the chosen start, already paid for (``run``)
+        key = phi.tobytes()
+        if key in self._recent:
+            return self._recent[key]
         self._charge(1.0)
         v = float(self.f(phi))
         self.evals += 1.0
         self.n_forward += 1
-        return self._seen(phi, v, "forward")
+        v = self._seen(phi, v, "forward")
+        if len(self._recent) > 64:
+            self._recent.pop(next(iter(self._recent)))
+        self._recent[key] = v
+        return v
 
     def value_and_grad(self, phi, window=None):
-        """(loss, gradient) at ``phi``; ``grad_cost`` evaluations. Non-finite entries are zeroed."""
-        self._charge(self.grad_cost)
+        """(loss, gradient) at ``phi``; ``grad_cost`` evaluations (``grad_cost_of(phi)`` where
+        given). Non-finite entries are zeroed."""
         phi = self.clip(phi)
+        cost = self.grad_cost if self.grad_cost_of is None else float(self.grad_cost_of(phi))
+        self._charge(cost)
         v, g = self.fg(phi, window)
         g = np.asarray(g, dtype=float)
         g = np.where(np.isfinite(g), g, 0.0)
-        self.evals += self.grad_cost
+        self.evals += cost
         self.n_gradient += 1
         return self._seen(phi, float(v), "gradient", window, float(np.linalg.norm(g))), g
 
@@ -175,6 +193,17 @@ def gradient(p: Problem, rng, settings: dict):
     k = len(p.phi0)
     phi = p.clip(p.phi0)
     f = p.value(phi)
+    grads = {}  # (phi bytes, window) -> gradient: a cycle that returns to a point reuses its fields
+    step0 = delta0  # the first trial's length in a fresh window: twice the last accepted step, at most delta0
+
+    def grad_at(phi, w):
+        key = (phi.tobytes(), w)
+        if key not in grads:
+            if len(grads) > 32:
+                grads.pop(next(iter(grads)))
+            grads[key] = p.value_and_grad(phi, w)[1]
+        return grads[key]
+
     while True:
         f_cycle, w = f, w0
         while True:  # one window: BFGS on its gradient field
@@ -182,35 +211,33 @@ def gradient(p: Problem, rng, settings: dict):
             # A windowed field is biased: below a 2 % step or a 10 % gain its detail is not
             # worth forward passes, and the window grows. The full horizon's is the true one.
             delta_min, slow = (1e-4, 0.0) if full else (0.02, 0.1)
-            _, g = p.value_and_grad(phi, None if full else w)
+            g = grad_at(phi, None if full else w)
             gn = np.linalg.norm(g)
-            H = np.eye(k) * (delta0 / gn if gn > 0 else 0.0)
+            H = np.eye(k) * (step0 / gn if gn > 0 else 0.0)
+            fresh = True  # H is a guess until the first curvature pair of this window
             moved_here = False
             while gn > 0:
                 d = -H @ g
                 size = np.linalg.norm(d)
                 if size > delta_max:
                     d *= delta_max / size
-                moved = False
-                for t in _ray(np.linalg.norm(d), delta_min, delta_max):
-                    cand = p.clip(phi + t * d)
-                    if np.array_equal(cand, phi):
-                        break  # pinned against the box in this direction
-                    fc = p.value(cand)
-                    if fc < f:
-                        moved = True
-                        break
-                if not moved:
+                found = _search(p, phi, f, d, float(g @ d), delta_min, delta_max)
+                if found is None:
                     break
+                cand, fc = found
                 gain = (f - fc) / max(abs(f), 1e-300)
                 phi, f, moved_here, s_ = cand, fc, True, cand - phi
+                step0 = min(delta0, 2.0 * float(np.linalg.norm(s_)))
                 if gain < slow:
                     break  # the window's field has little more to give
-                _, g_new = p.value_and_grad(phi, None if full else w)
+                g_new = grad_at(phi, None if full else w)
                 y = g_new - g
                 g = g_new
                 sy = float(s_ @ y)
                 if sy > 1e-12 * np.linalg.norm(s_) * np.linalg.norm(y):
+                    if fresh:  # scale the guess by the measured curvature first (Nocedal & Wright, eq. 6.20)
+                        H = np.eye(k) * (sy / float(y @ y))
+                    fresh = False
                     rho = 1.0 / sy
                     V = np.eye(k) - rho * np.outer(s_, y)
                     H = V @ H @ V.T + rho * np.outer(s_, s_)
@@ -223,23 +250,62 @@ def gradient(p: Problem, rng, settings: dict):
             return "converged"
 
 
-def _ray(size: float, delta_min: float, delta_max: float):
-    """Step multipliers tried along a direction of length ``size``: 1, then 2 and 4 (up to
-    ``delta_max`` log units), then 0.3, 0.09, ... down to ``delta_min``.
+def _search(p: Problem, phi, f: float, d, gd: float, delta_min: float, delta_max: float):
+    """The line search along ``d`` on the true loss: ``(point, loss)`` lower than ``f``, or None.
 
-    The longer trials are for a stabilising direction (``tune``'s stability-informed
+    Trials: the step at 1, then, if that raised the loss by at most 10 %, 2 and 4 times its
+    length (up to ``delta_max`` log units). The longer trials are for a stabilising direction (``tune``'s stability-informed
     gradient): a loop that limit-cycles often gets worse before it gets better, its error
     falling only once the step crosses into the stable region (robust_pid: +1.4 % at 0.5 log
-    units, -6 % at 1, -36 % at 2; benchmarks/RESULTS.md).
+    units, -6 % at 1, -36 % at 2; benchmarks/RESULTS.md). A step accepted at its full
+    length is doubled while that lowers the loss further (:func:`_extend`). Otherwise it
+    backtracks from the full length to the minimiser of the quadratic through ``f``, the
+    slope ``gd`` (the field's ``g @ d``) and the last trial, kept within 0.1 to 0.5 of that
+    trial (Nocedal & Wright, section 3.5), down to ``delta_min`` log units.
     """
-    yield 1.0
-    for t in (2.0, 4.0):
-        if t * size <= delta_max * (1 + 1e-9):
-            yield t
-    t = 0.3
-    while t * size >= delta_min:
-        yield t
-        t *= 0.3
+    size = float(np.linalg.norm(d))
+    first = None
+    for t in (1.0, 2.0, 4.0):
+        if t > 1.0 and (t * size > delta_max * (1 + 1e-9) or not first <= f + 0.1 * abs(f)):
+            break  # a rise of over 10 % is no plateau before a stable region: a longer step will not help
+        cand = p.clip(phi + t * d)
+        if np.array_equal(cand, phi):
+            return None  # pinned against the box in this direction
+        fc = p.value(cand)
+        if fc < f:
+            return _extend(p, phi, d, cand, fc, delta_max) if t == 1.0 else (cand, fc)
+        if first is None:
+            first = fc
+    t, ft = 1.0, first
+    while True:
+        curv = ft - f - gd * t  # > 0: the quadratic through the two values and the slope has a minimum
+        tq = -gd * t * t / (2.0 * curv) if gd < 0 and np.isfinite(ft) and curv > 0 else 0.3 * t
+        t = min(max(tq, 0.1 * t), 0.5 * t)
+        if t * size < delta_min:
+            return None
+        cand = p.clip(phi + t * d)
+        if np.array_equal(cand, phi):
+            return None
+        ft = p.value(cand)
+        if ft < f:
+            return cand, ft
+
+
+def _extend(p: Problem, phi, d, cand, fc, delta_max: float):
+    """A step accepted at its full length, doubled while that keeps lowering the loss (up
+    to ``delta_max`` log units): a gradient costs several forward passes (3 to 8), so
+    one more forward pass along a direction that still descends is cheap against the next
+    gradient. Returns the best (point, loss) along the ray."""
+    t = 1.0
+    while 2 * t * np.linalg.norm(d) <= delta_max * (1 + 1e-9):
+        c2 = p.clip(phi + 2 * t * d)
+        if np.array_equal(c2, cand):
+            break  # the box stops the ray
+        f2 = p.value(c2)
+        if not f2 < fc:
+            break
+        cand, fc, t = c2, f2, 2 * t
+    return cand, fc
 
 
 def adam(p: Problem, rng, settings: dict):
