@@ -106,10 +106,10 @@ def test_growth_rate_predicts_the_simulated_loop(kp, ki, unstable):
         assert predicted < 1.0 / cfg.duration  # at most the neutral mode of LuGre's memory at rest
 
 
-def test_stability_informed_gradient(tmp_path):
-    """The loss value is the plain one; a stable run keeps its pathwise derivative, an
-    unstable one is credited with its own size along its stabilising direction (the
-    definition in tune._stabilising, computed here from loop_growth by central differences)."""
+@pytest.fixture(scope="module")
+def informed():
+    """A PID batch of four plants at gains where the heavy plants' loops grow, with the
+    per-run Jacobians of the loss's terms, plain and stability-informed (one program)."""
     from ehss_jax.experiments.spec import parse_spec
     from ehss_jax.experiments.tune import make_batch, make_runs, tune_config
 
@@ -137,17 +137,25 @@ max_evals = 10
     batch = make_batch(spec, spec.seed, spec.n_samples)
     runs = make_runs(spec, cfg, spec.config())
     phi = jnp.log(jnp.array([1500.0, 3e4, 2.0]))
-    def jac(run_fn, stability):
-        def f(p):
-            terms, aux = run_fn(p, batch, None, stability)
-            return terms, (terms, aux["loss"])
-        J, (terms, loss) = jax.jacfwd(f, has_aux=True)(phi)
-        return np.asarray(J), np.asarray(terms), float(loss)
 
-    J_plain, plain, loss_p = jac(runs, False)
-    J_inf, informed, loss_s = jac(runs, True)
+    @jax.jit  # both in one program: compiled once
+    def jacobians(p):
+        def f(p, stability):
+            terms, aux = runs(p, batch, None, stability)
+            return terms, (terms, aux["loss"])
+        return jax.jacfwd(f, has_aux=True)(p, False), jax.jacfwd(f, has_aux=True)(p, True)
+
+    (J_plain, (plain, loss_p)), (J_inf, (informed, loss_s)) = jax.tree_util.tree_map(np.asarray, jacobians(phi))
+    return spec, cfg, batch, phi, J_plain, plain, loss_p, J_inf, informed, loss_s
+
+
+def test_stability_informed_gradient(informed):
+    """The loss value is the plain one; a stable run keeps its pathwise derivative, an
+    unstable one is credited with its own size along its stabilising direction (the
+    definition in tune._stabilising, computed here from loop_growth by central differences)."""
+    spec, cfg, batch, phi, J_plain, plain, loss_p, J_inf, informed, loss_s = informed
     np.testing.assert_array_equal(plain, informed)
-    assert loss_p == loss_s
+    assert float(loss_p) == float(loss_s)
 
     setup = batch[0]
     config = spec.config()
@@ -176,17 +184,45 @@ max_evals = 10
                                        atol=1e-9)
     assert 1 <= n_unstable < len(batch[1])  # at these gains the heavy plants' loops grow, the light ones' do not
     # reverse mode (w/FC's specs) takes each run's direction by one reverse pass per run: the same
-    # directions. All of the mode's own code is in _stabilising, so it is compared there alone
-    # (unit terms: an unstable run's derivative is its direction, a stable run's zero).
+    # directions as forward mode's, which the informed Jacobian above carries (an unstable run's
+    # RMSE derivative over its RMSE). All of the mode's own code is in _stabilising, so it is
+    # compared there alone (unit terms: an unstable run's derivative is its direction, a stable run's zero).
     import dataclasses
 
     from ehss_jax.experiments.tune import _stabilising
 
     ones = jnp.ones(len(batch[1]))
+    rev = dataclasses.replace(cfg, mode="reverse")
+    d_rev = np.asarray(jax.jit(jax.jacfwd(lambda p: _stabilising(p, rev, setup, config, (ones, ones))[0]))(phi))
+    grows = np.array([growth(np.asarray(phi), i) > 1.0 / spec.duration for i in range(len(batch[1]))])
+    d_fwd = np.where(grows[:, None], J_inf[0] / plain[0][:, None], 0.0)
+    assert np.count_nonzero(np.linalg.norm(d_rev, axis=1) > 0.99) == n_unstable
+    np.testing.assert_allclose(d_rev, d_fwd, rtol=1e-7, atol=1e-12)
 
-    def directions(c):
-        return np.asarray(jax.jit(jax.jacfwd(lambda p: _stabilising(p, c, setup, config, (ones, ones))[0]))(phi))
 
-    d_fwd = directions(cfg)
-    assert np.count_nonzero(np.linalg.norm(d_fwd, axis=1) > 0.99) == n_unstable
-    np.testing.assert_allclose(directions(dataclasses.replace(cfg, mode="reverse")), d_fwd, rtol=1e-7, atol=1e-12)
+def test_the_cvar_gradient_from_its_tail_runs_is_the_whole_batch_gradient(informed):
+    """A CVaR's gradient taken from a sub-batch holding only the runs with a derivative
+    (tail_gradient: the tail and the overdriven ones, the rest padding) equals the whole
+    batch's, assembled here from the per-run Jacobians: the mean of the tail runs' RMSE
+    derivatives plus the overdrive penalty's, stability-informed."""
+    import dataclasses
+
+    from ehss_jax.experiments.tune import _gather, make_loss, plan_rows, tail_gradient
+
+    spec, cfg, batch, phi, _, _, _, J_inf, terms, _ = informed
+    cfg = dataclasses.replace(cfg, loss="cvar", alpha=0.5, saturation_weight=1.0)
+    n = len(batch[1])
+    config = spec.config()
+    m, fg = tail_gradient(spec, cfg, config, n)
+    _, aux = jax.jit(make_loss(spec, cfg, config))(phi, batch)
+    needed, tail = np.asarray(aux["rows"]["needed"]), np.asarray(aux["rows"]["tail"])
+    k = int(np.ceil(0.5 * n))
+    worst = np.argsort(-terms[0])[:k]
+    assert set(np.flatnonzero(tail)) == set(worst)  # the tail: the k largest RMSEs
+    assert set(np.flatnonzero(needed)) == set(worst) | set(np.flatnonzero(terms[1] > 0))
+    idx = plan_rows(needed, m)
+    assert idx is not None and len(idx) == m < n and set(np.flatnonzero(needed)) <= set(idx)
+    g = np.asarray(jax.jit(fg)(phi, _gather(batch, idx), jnp.asarray(tail[idx]), jnp.int32(spec.n_steps)))
+    ref = J_inf[0][worst].sum(axis=0) / k + (2 * terms[1][:, None] * J_inf[1]).sum(axis=0) / n
+    np.testing.assert_allclose(g, ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())
+    assert plan_rows(np.ones(n, bool), m) is None  # needed runs that do not fit: the whole batch

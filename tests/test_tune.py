@@ -21,7 +21,8 @@ def tune_text(ctrl, tune_extra="", head_extra="", gains=None, sensors="clean", d
               scenarios='["s30_050", "s30_050_load"]'):
     g = json.dumps(gains or GAINS[ctrl])
     given = {line.split("=")[0].strip() for line in tune_extra.splitlines() if "=" in line}
-    defaults = "\n".join(f"{k} = {v}" for k, v in (("max_evals", 12), ("validation_n", 2)) if k not in given)
+    defaults = "\n".join(f"{k} = {v}" for k, v in (("max_evals", 12), ("validation_n", 2), ("loss", '"rmse"'))
+                         if k not in given)
     return f"""
 name = "t_{ctrl}"
 seed = 3
@@ -35,7 +36,6 @@ scenarios = {scenarios}
 {head_extra}
 [tune]
 gains = {g}
-loss = "rmse"
 {defaults}
 {tune_extra}
 """
@@ -74,11 +74,19 @@ def test_gradient_matches_central_differences(ctrl):
 
 
 def test_tuning_lowers_the_loss_and_is_reproducible(tmp_path):
-    text = tune_text("pid", tune_extra="max_evals = 40\n[tune.init]\nkp = 60.0\nki = 20.0\nkd = 0.05",
+    """A CVaR over 8 runs: each gradient comes from the 5-run sub-batch of its tail and
+    overdriven runs (tail_gradient), charged 5/8 of a whole one."""
+    text = tune_text("pid", tune_extra='loss = "cvar"\nalpha = 0.5\nmax_evals = 40\n'
+                                       '[tune.init]\nkp = 60.0\nki = 20.0\nkd = 0.05',
+                     head_extra="[sampling]\nn = 4\n[params.plant]\n"
+                                "m = { dist = \"loguniform\", low = 30.0, high = 120.0 }",
                      sensors="bench", precision="float32")
     spec, cfg = spec_and_cfg(text)
     a = run_tune(spec, cfg, tmp_path / "a", log=lambda s: None)
     assert a["method"] == "gradient" and a["gradients"] >= 2
+    assert a["gradient_rows"] == 5 and a["gradients_from_tail"] + a["gradients_whole_batch"] == a["gradients"]
+    assert a["evaluations"] == pytest.approx(a["forward_passes"] + a["grad_cost_nominal"] *
+                                             (5 / 8 * a["gradients_from_tail"] + a["gradients_whole_batch"]))
     assert a["loss_after"] < 0.5 * a["loss_before"]
     assert a["validation_after"] < 0.5 * a["validation_before"]
     assert a["gains_after"]["kp"] > 60.0  # a weak P-loop needs more gain

@@ -298,13 +298,30 @@ def make_batch(spec: Spec, seed: int, n_samples: int, corners: bool = False, pla
     return setup, cols["sample_id"].astype(np.int32), cols["scenario_index"].astype(np.int32), s.seed
 
 
+def tail_size(cfg: TuneConfig, n: int) -> int:
+    """The runs the CVaR averages: the worst ceil((1 - alpha) n) of n (at least one)."""
+    return max(1, int(math.ceil((1.0 - cfg.alpha) * n)))
+
+
 def _aggregate(r, cfg: TuneConfig):
     if cfg.loss == "mse":
         return jnp.mean(r * r)
     if cfg.loss == "rmse":
         return jnp.mean(r)
-    k = max(1, int(math.ceil((1.0 - cfg.alpha) * r.shape[0])))
-    return jnp.mean(jax.lax.top_k(r, k)[0])
+    return jnp.mean(jax.lax.top_k(r, tail_size(cfg, r.shape[0]))[0])
+
+
+def _rows_with_derivative(r, over, cfg: TuneConfig):
+    """(needed, tail) per run. The CVaR averages the tail; with no effort term a run outside
+    it enters the loss only through its overdrive, whose derivative is zero while its valve
+    stays within the limits (relu). So the loss's gradient is that of the needed runs alone
+    (:func:`tail_gradient`). Other losses need every run."""
+    if cfg.loss != "cvar" or cfg.effort_weight > 0:
+        every = jnp.ones(r.shape, bool)
+        return every, every
+    idx = jax.lax.top_k(r, tail_size(cfg, r.shape[0]))[1]  # the very runs _aggregate averages
+    tail = jnp.zeros(r.shape, bool).at[idx].set(True)
+    return tail | ((over > 0) & (cfg.saturation_weight > 0)), tail
 
 
 def make_runs(spec: Spec, cfg: TuneConfig, config: SimConfig):
@@ -334,8 +351,10 @@ def make_runs(spec: Spec, cfg: TuneConfig, config: SimConfig):
             r, over, growth = _stabilising(phi, cfg, setup, config, (r, over))
         base = _aggregate(r, cfg)
         total = base + cfg.effort_weight * jnp.mean(u * u) + cfg.saturation_weight * jnp.mean(over * over)
+        needed, tail = _rows_with_derivative(r, over, cfg)
         aux = {"loss": total, "objective": base, "n_diverged": jnp.sum(div),
-               "median_rmse_mm": jnp.nanmedian(jnp.where(div, jnp.nan, m.rmse_mm))}
+               "median_rmse_mm": jnp.nanmedian(jnp.where(div, jnp.nan, m.rmse_mm)),
+               "rows": {"needed": needed, "tail": tail}}  # per run (the tail gradient's plan)
         if growth is not None:
             aux["n_unstable"] = jnp.sum(growth > 1.0 / config.duration)
         return jnp.stack([r, over, u]), aux
@@ -462,6 +481,55 @@ def _grad_fn(spec: Spec, cfg: TuneConfig, config: SimConfig):
     return fg
 
 
+def _gather(batch, idx):
+    """The rows ``idx`` of a batch from :func:`make_batch` (each row's noise is keyed by its
+    own ids, so a row computes the same in any sub-batch)."""
+    setup, sids, cids, seed = batch
+    sub = jax.tree_util.tree_map(lambda x: x[idx] if np.ndim(x) else x, setup)
+    return sub, sids[idx], cids[idx], seed
+
+
+def tail_gradient(spec: Spec, cfg: TuneConfig, config: SimConfig, n: int):
+    """``(m, fg)``: the loss's gradient from a sub-batch of m of the n training runs, or None.
+
+    With the CVaR and no effort term only the tail and the overdriven runs have a
+    derivative in the loss (:func:`_rows_with_derivative`; the CVaR's derivative is the
+    mean of its tail runs' derivatives). ``fg(phi, sub, tail, window)`` differentiates the
+    part of the loss that a sub-batch carries, ``sum(r[tail]) / k + saturation_weight *
+    sum(over^2) / n``: the whole batch's gradient when ``sub`` holds every needed run, the
+    other rows padding with no derivative (:func:`plan_rows`). m is fixed (the tail plus an
+    eighth of the batch for overdriven runs), so one program serves every step; a step whose
+    needed runs do not fit takes the whole batch's gradient. Half the runs of an alpha = 0.5
+    CVaR: about 0.6 of the price.
+    """
+    if cfg.loss != "cvar" or cfg.effort_weight > 0:
+        return None
+    k = tail_size(cfg, n)
+    m = min(n, k + math.ceil(n / 8))
+    if m >= n:
+        return None
+    runs = make_runs(spec, cfg, config)
+    stability = cfg.stability and cfg.method == "gradient"
+
+    def part(phi, sub, tail, window):
+        terms, _ = runs(phi, sub, window, stability)
+        return jnp.sum(jnp.where(tail, terms[0], 0.0)) / k + cfg.saturation_weight * jnp.sum(terms[1] ** 2) / n
+
+    if cfg.mode == "forward":
+        return m, lambda phi, sub, tail, window: jax.jacfwd(part)(phi, sub, tail, window)
+    return m, jax.grad(part)
+
+
+def plan_rows(needed, m: int):
+    """Sorted indices of an m-row sub-batch holding every needed run, padded with the first
+    others; None when the needed runs do not fit."""
+    needed = np.asarray(needed, bool)
+    idx = np.flatnonzero(needed)
+    if len(idx) > m:
+        return None
+    return np.sort(np.concatenate([idx, np.flatnonzero(~needed)[:m - len(idx)]]))
+
+
 def nominal_grad_cost(cfg: TuneConfig) -> float:
     """Forward-pass equivalents charged per gradient: 1 + one per tangent in forward mode;
     in reverse mode the checkpointed forward, its recomputation and the adjoint sweep (about
@@ -505,17 +573,57 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
     fwd_val_c = jax.jit(f_loss).lower(jnp.asarray(phi0, dtype), val).compile()
     grad_c, grad_cost_measured = None, None
     n_steps = spec.n_steps
-    if gradient_based:
-        grad_c = jax.jit(_grad_fn(spec, cfg, config)).lower(jnp.asarray(phi0, dtype), train,
-                                                             jnp.int32(n_steps)).compile()
+    # method gradient with a CVaR: each gradient from the runs that have a derivative
+    # (tail_gradient), planned from the forward pass at the same point, which the method
+    # always evaluates first; the whole batch's program is compiled only if a plan fails
+    tail = tail_gradient(spec, cfg, config, n_train) if cfg.method == "gradient" else None
+    full_fg = jax.jit(_grad_fn(spec, cfg, config)) if gradient_based else None
+    sub_c = None
+    if tail is not None:
+        m_rows = tail[0]
+        sub_c = jax.jit(tail[1]).lower(jnp.asarray(phi0, dtype), _gather(train, np.arange(m_rows)),
+                                       jnp.zeros(m_rows, bool), jnp.int32(n_steps)).compile()
+    elif gradient_based:
+        grad_c = full_fg.lower(jnp.asarray(phi0, dtype), train, jnp.int32(n_steps)).compile()
     compile_s = time.perf_counter() - t0
-    mem = {"step_bytes": _memory(grad_c) if grad_c is not None else None, "forward_bytes": _memory(fwd_train_c)}
+    mem = {"step_bytes": _memory(grad_c or sub_c) if gradient_based else None, "forward_bytes": _memory(fwd_train_c)}
+    seen = {}  # phi bytes -> (loss, needed runs, tail runs) of recent forward passes
+    tail_stats = {"gradients_from_tail": 0, "gradients_whole_batch": 0}
 
     def f_train(phi):
-        return float(fwd_train_c(jnp.asarray(phi, dtype), train)[0])
+        v, aux = fwd_train_c(jnp.asarray(phi, dtype), train)
+        if sub_c is not None:
+            if len(seen) > 16:
+                seen.pop(next(iter(seen)))
+            seen[np.asarray(phi, float).tobytes()] = (float(v), np.asarray(aux["rows"]["needed"]),
+                                                      np.asarray(aux["rows"]["tail"]))
+        return float(v)
+
+    def plan(phi):
+        hit = seen.get(np.asarray(phi, float).tobytes()) if sub_c is not None else None
+        idx = plan_rows(hit[1], m_rows) if hit is not None else None
+        return (hit, idx) if idx is not None else None
+
+    def grad_cost_of(phi):
+        return nominal_grad_cost(cfg) * (m_rows / n_train if plan(phi) is not None else 1.0)
 
     def fg_train(phi, window):
-        v, g = grad_c(jnp.asarray(phi, dtype), train, jnp.int32(n_steps if window is None else window))
+        nonlocal grad_c, compile_s
+        w = jnp.int32(n_steps if window is None else window)
+        pl = plan(phi)
+        if pl is not None:
+            (v, _, tail_rows), idx = pl
+            g = sub_c(jnp.asarray(phi, dtype), _gather(train, idx), jnp.asarray(tail_rows[idx]), w)
+            tail_stats["gradients_from_tail"] += 1
+            return v, np.asarray(g)
+        if grad_c is None:  # compiled on first need, outside the method's budget like all compiles
+            t = time.perf_counter()
+            grad_c = full_fg.lower(jnp.asarray(phi0, dtype), train, jnp.int32(n_steps)).compile()
+            dt = time.perf_counter() - t
+            compile_s += dt
+            problem.t0 += dt
+        v, g = grad_c(jnp.asarray(phi, dtype), train, w)
+        tail_stats["gradients_whole_batch"] += 1
         return float(v), np.asarray(g)
 
     def f_val(phi):
@@ -523,12 +631,17 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
 
     def aux_of(phi, which):
         c, b = (fwd_val_c, val) if which == "val" else (fwd_train_c, train)
-        return {k: float(v) for k, v in c(jnp.asarray(phi, dtype), b)[1].items()}
+        return {k: float(v) for k, v in c(jnp.asarray(phi, dtype), b)[1].items() if k != "rows"}
 
     if gradient_based:  # the measured price of a gradient, in forward passes of the training batch
         t = time.perf_counter(); fwd_train_c(jnp.asarray(phi0, dtype), train)[0].block_until_ready()
         tf = time.perf_counter() - t
-        t = time.perf_counter(); jax.block_until_ready(grad_c(jnp.asarray(phi0, dtype), train, jnp.int32(n_steps)))
+        t = time.perf_counter()
+        if sub_c is not None:  # the price of the program the steps use: m of the n runs
+            jax.block_until_ready(sub_c(jnp.asarray(phi0, dtype), _gather(train, np.arange(m_rows)),
+                                        jnp.zeros(m_rows, bool), jnp.int32(n_steps)))
+        else:
+            jax.block_until_ready(grad_c(jnp.asarray(phi0, dtype), train, jnp.int32(n_steps)))
         grad_cost_measured = (time.perf_counter() - t) / max(tf, 1e-9)
     start_train, start_val = aux_of(phi0, "train"), aux_of(phi0, "val")
     validations = []
@@ -551,6 +664,7 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
         max_evals = cfg.steps * nominal_grad_cost(cfg) + 1
     problem = optimisers.Problem(
         f=f_train, fg=fg_train, lo=lo, hi=hi, phi0=phi0, grad_cost=nominal_grad_cost(cfg), runs=n_train,
+        grad_cost_of=grad_cost_of if sub_c is not None else None,
         starts=[np.log([g[n] for n in cfg.gains]) for _, g in cfg.starts],
         budget_s=budget_s, max_evals=max_evals, on_checkpoint=validate,
         checkpoint_every_s=budget_s / 10 if budget_s else None,
@@ -596,6 +710,8 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
         "validation_before": start_val["loss"], "validation_after": end_val, "best_step": best_step,
         "steps_run": len(problem.history), "evaluations": problem.evals, "forward_passes": problem.n_forward,
         "gradients": problem.n_gradient, "grad_cost_nominal": problem.grad_cost if gradient_based else None,
+        "gradient_rows": m_rows if sub_c is not None else (n_train if gradient_based else None),
+        **(tail_stats if sub_c is not None else {}),
         "grad_cost_measured": grad_cost_measured, "closed_loops_spent": spent_loops,
         "variations_spent": int(round(spent_loops)),
         "wall_s": wall, "compile_s": compile_s, "peak_bytes_step": mem["step_bytes"],
