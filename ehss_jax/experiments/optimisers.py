@@ -27,10 +27,8 @@ that is linearly unstable (it limit-cycles or chatters against the valve) has no
 linearised loop (``tune._stabilising``). So:
 
 1. within one window length, BFGS on the windowed gradient field: the first step is the
-   normalised gradient times 0.5 log units (a factor of 1.65; after the first accepted step,
-   twice the last accepted step's length, if shorter), later ones the
-   quasi-Newton step (the gains' scales differ by decades; the first curvature pair also
-   rescales the initial guess), capped at 2 log units;
+   normalised gradient times 0.5 (log units, a factor of 1.65), later ones the
+   quasi-Newton step (the gains' scales differ by decades), capped at 2 log units;
 2. each step is tried at 1, 2 and 4 times its length (up to 2 log units), then
    backtracked (quadratic interpolation, :func:`_search`), on the true, full-horizon loss
    until it lowers it: a misleading gradient costs forward passes, never progress; a step
@@ -194,7 +192,6 @@ def gradient(p: Problem, rng, settings: dict):
     phi = p.clip(p.phi0)
     f = p.value(phi)
     grads = {}  # (phi bytes, window) -> gradient: a cycle that returns to a point reuses its fields
-    step0 = delta0  # the first trial's length in a fresh window: twice the last accepted step, at most delta0
 
     def grad_at(phi, w):
         key = (phi.tobytes(), w)
@@ -213,8 +210,7 @@ def gradient(p: Problem, rng, settings: dict):
             delta_min, slow = (1e-4, 0.0) if full else (0.02, 0.1)
             g = grad_at(phi, None if full else w)
             gn = np.linalg.norm(g)
-            H = np.eye(k) * (step0 / gn if gn > 0 else 0.0)
-            fresh = True  # H is a guess until the first curvature pair of this window
+            H = np.eye(k) * (delta0 / gn if gn > 0 else 0.0)
             moved_here = False
             while gn > 0:
                 d = -H @ g
@@ -227,7 +223,6 @@ def gradient(p: Problem, rng, settings: dict):
                 cand, fc = found
                 gain = (f - fc) / max(abs(f), 1e-300)
                 phi, f, moved_here, s_ = cand, fc, True, cand - phi
-                step0 = min(delta0, 2.0 * float(np.linalg.norm(s_)))
                 if gain < slow:
                     break  # the window's field has little more to give
                 g_new = grad_at(phi, None if full else w)
@@ -235,9 +230,6 @@ def gradient(p: Problem, rng, settings: dict):
                 g = g_new
                 sy = float(s_ @ y)
                 if sy > 1e-12 * np.linalg.norm(s_) * np.linalg.norm(y):
-                    if fresh:  # scale the guess by the measured curvature first (Nocedal & Wright, eq. 6.20)
-                        H = np.eye(k) * (sy / float(y @ y))
-                    fresh = False
                     rho = 1.0 / sy
                     V = np.eye(k) - rho * np.outer(s_, y)
                     H = V @ H @ V.T + rho * np.outer(s_, s_)
