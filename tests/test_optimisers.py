@@ -67,47 +67,22 @@ def test_derivative_free_methods_reach_the_minimum(method):
     np.testing.assert_allclose(p.best_phi, centre, atol=2e-2)
 
 
-def test_a_step_accepted_at_full_length_is_doubled_while_it_descends():
-    # f falls along the ray up to x = 1.7; from 0 with an accepted step of 0.25 the doublings
-    # reach 0.5, 1.0 and 2.0, each lower than the last, and 4.0 is past the cap of 2 log units
-    f, _, calls = quadratic([1.7], [1.0])
-    p = problem(f, None, 1)
-    p.start()
-    cand, fc = opt._extend(p, np.zeros(1), np.array([0.25]), np.array([0.25]), f(np.array([0.25])), 2.0)
-    np.testing.assert_allclose(cand, [2.0])
-    assert math.isclose(fc, 0.09)
-    assert p.n_forward == 3
+def test_ray_tries_longer_then_shorter_steps_within_its_limits():
+    ts = list(opt._ray(0.5, 0.02, 2.0))
+    assert ts[:3] == [1.0, 2.0, 4.0]  # 4 x 0.5 = 2 log units, the cap
+    assert all(t * 0.5 >= 0.02 for t in ts)
+    assert all(b < a for a, b in zip(ts[3:], ts[4:]))
+    assert list(opt._ray(1.5, 0.02, 2.0))[:2] == [1.0, 0.3]  # 2 x 1.5 exceeds the cap
 
 
-def test_the_extension_stops_at_the_first_rise():
-    f, _, calls = quadratic([0.7], [1.0])
-    p = problem(f, None, 1)
-    p.start()
-    cand, fc = opt._extend(p, np.zeros(1), np.array([0.5]), np.array([0.5]), f(np.array([0.5])), 2.0)
-    np.testing.assert_allclose(cand, [0.5])  # f(1.0) = 0.09 > f(0.5) = 0.04: one pass spent, no move
-    assert p.n_forward == 1
-
-
-def test_backtracking_lands_on_the_minimum_of_a_quadratic_in_one_trial():
-    # f = (x - 0.3)^2 from 0 along d = 1 (slope -0.6): the full step is worse (f 0.49, a rise
-    # of over 10 %, so no longer step is tried); the quadratic through f(0), the slope and f(1)
-    # has its minimum at 0.3
-    f, _, _ = quadratic([0.3], [1.0])
-    p = problem(f, None, 1)
-    p.start()
-    cand, fc = opt._search(p, np.zeros(1), 0.09, np.array([1.0]), -0.6, 1e-4, 2.0)
-    np.testing.assert_allclose(cand, [0.3], atol=1e-12)
-    assert fc < 1e-20 and p.n_forward == 2
-
-
-def test_a_plateau_before_a_drop_is_crossed_by_a_longer_step():
-    # a stabilising direction: the loss rises by 5 % over the first log unit, then falls (the
-    # loop crosses into the stable region); backtracking alone would never find the drop
-    p = problem(lambda x: 1.0 + 0.05 * float(x[0]) if x[0] < 1.5 else 0.5, None, 1)
-    p.start()
-    cand, fc = opt._search(p, np.zeros(1), 1.0, np.array([1.0]), -0.1, 1e-4, 2.0)
-    np.testing.assert_allclose(cand, [2.0])
-    assert fc == 0.5 and p.n_forward == 2
+def test_a_gradient_at_a_point_and_window_already_seen_is_reused():
+    # the minimum lies on the box's bound: the method's last cycle returns to its point, where
+    # every field is one it has computed already
+    f, fg, calls = quadratic([20.0, 0.0], [1.0, 1.0])
+    p = problem(f, fg, 2, max_evals=300)
+    assert opt.run("gradient", p, 0, {"horizon_samples": 100, "window0_samples": 20}) == "converged"
+    keys = [(tuple(h["phi"]), h["window"]) for h in p.history if h["kind"] == "gradient"]
+    assert len(keys) == len(set(keys)) == calls["fg"]
 
 
 def test_a_point_evaluated_lately_is_neither_recomputed_nor_charged():
@@ -116,15 +91,6 @@ def test_a_point_evaluated_lately_is_neither_recomputed_nor_charged():
     p.start()
     assert p.value(np.array([0.25])) == p.value(np.array([0.25]))
     assert calls["f"] == 1 and p.evals == 1.0
-
-
-def test_a_search_from_the_minimum_gives_up_within_its_smallest_step():
-    f, _, _ = quadratic([0.0], [1.0])
-    p = problem(f, None, 1)
-    p.start()
-    assert opt._search(p, np.zeros(1), 0.0, np.array([0.5]), -1e-3, 1e-4, 2.0) is None
-    # 1, 2 and 4 times, then at least halving from 0.5 down to 1e-4 log units: at most 3 + 13 passes
-    assert 2 <= p.n_forward <= 3 + int(np.ceil(np.log2(0.5 / 1e-4)))
 
 
 def test_a_box_pinned_start_does_not_loop():

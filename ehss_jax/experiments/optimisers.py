@@ -30,10 +30,8 @@ linearised loop (``tune._stabilising``). So:
    normalised gradient times 0.5 (log units, a factor of 1.65), later ones the
    quasi-Newton step (the gains' scales differ by decades), capped at 2 log units;
 2. each step is tried at 1, 2 and 4 times its length (up to 2 log units), then
-   backtracked (quadratic interpolation, :func:`_search`), on the true, full-horizon loss
-   until it lowers it: a misleading gradient costs forward passes, never progress; a step
-   accepted at its full length is doubled while that lowers the loss further (a forward
-   pass is 1/3 to 1/8 of a gradient);
+   backtracked (x0.3), on the true, full-horizon loss until it lowers it: a misleading
+   gradient costs forward passes, never progress;
 3. continuation: when no step helps (a step under 0.02 log units) or a step gains less
    than 10 %, the window grows 5x, up to the whole horizon, where the gradient is the true
    one (and steps down to 1e-4 are tried). A cycle that ends without improving stops the
@@ -217,10 +215,17 @@ def gradient(p: Problem, rng, settings: dict):
                 size = np.linalg.norm(d)
                 if size > delta_max:
                     d *= delta_max / size
-                found = _search(p, phi, f, d, float(g @ d), delta_min, delta_max)
-                if found is None:
+                moved = False
+                for t in _ray(np.linalg.norm(d), delta_min, delta_max):
+                    cand = p.clip(phi + t * d)
+                    if np.array_equal(cand, phi):
+                        break  # pinned against the box in this direction
+                    fc = p.value(cand)
+                    if fc < f:
+                        moved = True
+                        break
+                if not moved:
                     break
-                cand, fc = found
                 gain = (f - fc) / max(abs(f), 1e-300)
                 phi, f, moved_here, s_ = cand, fc, True, cand - phi
                 if gain < slow:
@@ -242,62 +247,23 @@ def gradient(p: Problem, rng, settings: dict):
             return "converged"
 
 
-def _search(p: Problem, phi, f: float, d, gd: float, delta_min: float, delta_max: float):
-    """The line search along ``d`` on the true loss: ``(point, loss)`` lower than ``f``, or None.
+def _ray(size: float, delta_min: float, delta_max: float):
+    """Step multipliers tried along a direction of length ``size``: 1, then 2 and 4 (up to
+    ``delta_max`` log units), then 0.3, 0.09, ... down to ``delta_min``.
 
-    Trials: the step at 1, then, if that raised the loss by at most 10 %, 2 and 4 times its
-    length (up to ``delta_max`` log units). The longer trials are for a stabilising direction (``tune``'s stability-informed
+    The longer trials are for a stabilising direction (``tune``'s stability-informed
     gradient): a loop that limit-cycles often gets worse before it gets better, its error
     falling only once the step crosses into the stable region (robust_pid: +1.4 % at 0.5 log
-    units, -6 % at 1, -36 % at 2; benchmarks/RESULTS.md). A step accepted at its full
-    length is doubled while that lowers the loss further (:func:`_extend`). Otherwise it
-    backtracks from the full length to the minimiser of the quadratic through ``f``, the
-    slope ``gd`` (the field's ``g @ d``) and the last trial, kept within 0.1 to 0.5 of that
-    trial (Nocedal & Wright, section 3.5), down to ``delta_min`` log units.
+    units, -6 % at 1, -36 % at 2; benchmarks/RESULTS.md).
     """
-    size = float(np.linalg.norm(d))
-    first = None
-    for t in (1.0, 2.0, 4.0):
-        if t > 1.0 and (t * size > delta_max * (1 + 1e-9) or not first <= f + 0.1 * abs(f)):
-            break  # a rise of over 10 % is no plateau before a stable region: a longer step will not help
-        cand = p.clip(phi + t * d)
-        if np.array_equal(cand, phi):
-            return None  # pinned against the box in this direction
-        fc = p.value(cand)
-        if fc < f:
-            return _extend(p, phi, d, cand, fc, delta_max) if t == 1.0 else (cand, fc)
-        if first is None:
-            first = fc
-    t, ft = 1.0, first
-    while True:
-        curv = ft - f - gd * t  # > 0: the quadratic through the two values and the slope has a minimum
-        tq = -gd * t * t / (2.0 * curv) if gd < 0 and np.isfinite(ft) and curv > 0 else 0.3 * t
-        t = min(max(tq, 0.1 * t), 0.5 * t)
-        if t * size < delta_min:
-            return None
-        cand = p.clip(phi + t * d)
-        if np.array_equal(cand, phi):
-            return None
-        ft = p.value(cand)
-        if ft < f:
-            return cand, ft
-
-
-def _extend(p: Problem, phi, d, cand, fc, delta_max: float):
-    """A step accepted at its full length, doubled while that keeps lowering the loss (up
-    to ``delta_max`` log units): a gradient costs several forward passes (3 to 8), so
-    one more forward pass along a direction that still descends is cheap against the next
-    gradient. Returns the best (point, loss) along the ray."""
-    t = 1.0
-    while 2 * t * np.linalg.norm(d) <= delta_max * (1 + 1e-9):
-        c2 = p.clip(phi + 2 * t * d)
-        if np.array_equal(c2, cand):
-            break  # the box stops the ray
-        f2 = p.value(c2)
-        if not f2 < fc:
-            break
-        cand, fc, t = c2, f2, 2 * t
-    return cand, fc
+    yield 1.0
+    for t in (2.0, 4.0):
+        if t * size <= delta_max * (1 + 1e-9):
+            yield t
+    t = 0.3
+    while t * size >= delta_min:
+        yield t
+        t *= 0.3
 
 
 def adam(p: Problem, rng, settings: dict):
