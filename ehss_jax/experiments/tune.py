@@ -311,12 +311,17 @@ def _aggregate(r, cfg: TuneConfig):
     return jnp.mean(jax.lax.top_k(r, tail_size(cfg, r.shape[0]))[0])
 
 
+def _tail_only(cfg: TuneConfig) -> bool:
+    """Whether only the CVaR's tail and the overdriven runs have a derivative in the loss."""
+    return cfg.loss == "cvar" and cfg.effort_weight <= 0
+
+
 def _rows_with_derivative(r, over, cfg: TuneConfig):
     """(needed, tail) per run. The CVaR averages the tail; with no effort term a run outside
     it enters the loss only through its overdrive, whose derivative is zero while its valve
     stays within the limits (relu). So the loss's gradient is that of the needed runs alone
     (:func:`tail_gradient`). Other losses need every run."""
-    if cfg.loss != "cvar" or cfg.effort_weight > 0:
+    if not _tail_only(cfg):
         every = jnp.ones(r.shape, bool)
         return every, every
     idx = jax.lax.top_k(r, tail_size(cfg, r.shape[0]))[1]  # the very runs _aggregate averages
@@ -502,7 +507,7 @@ def tail_gradient(spec: Spec, cfg: TuneConfig, config: SimConfig, n: int):
     needed runs do not fit takes the whole batch's gradient. Half the runs of an alpha = 0.5
     CVaR: about 0.6 of the price.
     """
-    if cfg.loss != "cvar" or cfg.effort_weight > 0:
+    if not _tail_only(cfg):
         return None
     k = tail_size(cfg, n)
     m = min(n, k + math.ceil(n / 8))
@@ -581,8 +586,8 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
     sub_c = None
     if tail is not None:
         m_rows = tail[0]
-        sub_c = jax.jit(tail[1]).lower(jnp.asarray(phi0, dtype), _gather(train, np.arange(m_rows)),
-                                       jnp.zeros(m_rows, bool), jnp.int32(n_steps)).compile()
+        sub0 = (_gather(train, np.arange(m_rows)), jnp.zeros(m_rows, bool))  # a sub-batch of the program's shape
+        sub_c = jax.jit(tail[1]).lower(jnp.asarray(phi0, dtype), *sub0, jnp.int32(n_steps)).compile()
     elif gradient_based:
         grad_c = full_fg.lower(jnp.asarray(phi0, dtype), train, jnp.int32(n_steps)).compile()
     compile_s = time.perf_counter() - t0
@@ -638,8 +643,7 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
         tf = time.perf_counter() - t
         t = time.perf_counter()
         if sub_c is not None:  # the price of the program the steps use: m of the n runs
-            jax.block_until_ready(sub_c(jnp.asarray(phi0, dtype), _gather(train, np.arange(m_rows)),
-                                        jnp.zeros(m_rows, bool), jnp.int32(n_steps)))
+            jax.block_until_ready(sub_c(jnp.asarray(phi0, dtype), *sub0, jnp.int32(n_steps)))
         else:
             jax.block_until_ready(grad_c(jnp.asarray(phi0, dtype), train, jnp.int32(n_steps)))
         grad_cost_measured = (time.perf_counter() - t) / max(tf, 1e-9)
