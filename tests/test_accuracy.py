@@ -16,7 +16,7 @@ from ehss_jax.experiments.spec import parse_spec
 from ehss_jax.experiments.sweep import run_sweep
 from ehss_jax.experiments.variations import rows, setup_from_columns
 from ehss_jax.experiments import store
-from ehss_jax.simulate import TRAJ_FIELDS, row_key, simulate_jit
+from ehss_jax.simulate import TRAJ_FIELDS, row_key, simulate, specialise
 
 # A stiff plant (20 kg, beta 1.4e9, 200 Hz valve, sigma0 1e8) under the nominal-plant BSC (its
 # stiff gains; the robust defaults are gentler) at a 500 Hz control rate: 2 ms samples, so a
@@ -68,15 +68,21 @@ sigma0 = { dist = "loguniform", low = 1e5, high = 1e6 }
 """
 
 
+# the plain single run, with the substep count a runtime argument: one program per controller
+# serves every count these tests compare (a static count compiles one per count)
+_single = jax.jit(simulate, static_argnames=("controller", "config"))
+
+
 def _y(spec, n_sub, row=0, ctrl=None):
     """y(t) of one row by the plain jitted single run (not the check's batched path), at n_sub substeps."""
     ctrl = ctrl or spec.controllers[0]
     row += spec.controllers.index(ctrl) * spec.rows_per_controller  # the rows are controller-major
     cols = rows(spec, row, row + 1)
     setup = setup_from_columns({k: v[0] for k, v in cols.items() if isinstance(v[0], float)}, ctrl)
-    cfg = E.SimConfig(duration=spec.duration, rate=spec.rate, substeps=n_sub, precision=spec.precision, record_every=1)
+    cfg = E.SimConfig(duration=spec.duration, rate=spec.rate, substeps=1, precision=spec.precision, record_every=1)
     key = row_key(spec.seed, int(cols["sample_id"][0]), int(cols["scenario_index"][0]))
-    res = simulate_jit(ctrl, setup.gains(ctrl), setup.params, setup.scenario, key, cfg, setup.model)
+    res = _single(ctrl, setup.gains(ctrl), setup.params, setup.scenario, key, specialise(cfg, setup.params),
+                  setup.model, np.int32(n_sub))
     return np.asarray(res.trajectory)[:, TRAJ_FIELDS.index("y")]
 
 

@@ -251,7 +251,10 @@ def test_projection_keeps_estimates_in_bounds():
     assert np.any(new[:, :4] == lo) and np.any(new[:, :4] == hi), "extreme inputs should reach the bounds"
 
 
-@pytest.mark.parametrize("ctrl", E.CONTROLLERS)
+# w/FC only: its law contains BSC's, its tuning specs take reverse mode, and reverse mode
+# through the PID loop is exercised by ehss worst's climb (tests/test_worst.py); forward-mode
+# gradients of every controller are checked against central differences in tests/test_tune.py
+@pytest.mark.parametrize("ctrl", ["wfc"])
 def test_grad_of_rmse_wrt_gains_is_finite(ctrl):
     cfg = E.SimConfig(duration=0.6)
     sc = SCEN._replace(settle=0.2)

@@ -10,7 +10,7 @@ import pytest
 from ehss_jax import stability as stab
 from ehss_jax.model import plant as plant_mod
 from ehss_jax.model.params import SENSOR_PRESETS, PIDGains, Setup, SimConfig
-from ehss_jax.simulate import TRAJ_FIELDS, simulate
+from ehss_jax.simulate import TRAJ_FIELDS, simulate_jit
 
 
 def numpy_log_radius(J):
@@ -81,12 +81,16 @@ def _simulated_growth(kp, ki, cfg, st, sc, y0s=(1e-8, 2e-8)):
     ys = []
     for y0 in y0s:
         params = st.params._replace(sensors=SENSOR_PRESETS["clean"], plant=st.plant._replace(y0=y0))
-        res = simulate("pid", PIDGains(kp=kp, ki=ki, kd=0.0, tf=0.002), params, sc, jax.random.key(0), cfg, st.model)
+        res = simulate_jit("pid", PIDGains(kp=kp, ki=ki, kd=0.0, tf=0.002), params, sc, jax.random.key(0), cfg, st.model)
         ys.append(np.asarray(res.trajectory)[:, TRAJ_FIELDS.index("y")])
     env = np.abs(ys[1] - ys[0]).reshape(-1, 25).max(axis=1)  # 25 ms envelopes
     t = (np.arange(len(env)) + 0.5) * 0.025
     keep = (t > 0.05) & (env < 1e-5) & (env > 1e-16)  # linear regime, above round-off
     return np.polyfit(t[keep], np.log(env[keep]), 1)[0], params
+
+
+# jitted with the gains and plant as arguments: the three cases below share one program each
+_loop_growth = jax.jit(stab.loop_growth, static_argnames=("controller", "config", "n_points"))
 
 
 @pytest.mark.parametrize("kp, ki, unstable", [(2000.0, 0.0, True), (3000.0, 0.0, True), (1000.0, 3e4, False)])
@@ -98,7 +102,7 @@ def test_growth_rate_predicts_the_simulated_loop(kp, ki, unstable):
     sc = st.scenario._replace(amp=0.0, settle=0.0)
     cfg = SimConfig(duration=0.6, substeps=4, record_every=1)
     measured, params = _simulated_growth(kp, ki, cfg, st, sc)
-    predicted = float(stab.loop_growth("pid", PIDGains(kp=kp, ki=ki, kd=0.0, tf=0.002), params, sc, st.model, cfg))
+    predicted = float(_loop_growth("pid", PIDGains(kp=kp, ki=ki, kd=0.0, tf=0.002), params, sc, st.model, cfg))
     if unstable:
         assert measured > 3.0 and predicted == pytest.approx(measured, rel=0.15)
     else:
@@ -160,24 +164,28 @@ def test_stability_informed_gradient(informed):
     setup = batch[0]
     config = spec.config()
 
+    n = len(batch[1])
+    rows = [jax.tree_util.tree_map(lambda a: a[i] if np.ndim(a) else a, setup) for i in range(n)]
+
     @jax.jit
     def growth_of(p, row):
         g = PIDGains(kp=jnp.exp(p[0]), ki=jnp.exp(p[1]), kd=jnp.exp(p[2]), tf=0.002)
         return stab.loop_growth("pid", g, row.params, row.scenario, row.model, config)
 
-    def growth(p, i):
-        return float(growth_of(jnp.asarray(p), jax.tree_util.tree_map(lambda a: a[i] if np.ndim(a) else a, setup)))
+    # every run at phi and at phi +- eps along each gain, in one call (7 x n single-run growths)
+    eps = 1e-4
+    points = np.concatenate([np.asarray(phi)[None], np.asarray(phi) + eps * np.eye(3), np.asarray(phi) - eps * np.eye(3)])
+    each = jax.jit(jax.vmap(jax.vmap(growth_of, in_axes=(0, None)), in_axes=(None, 0)))
+    G = np.asarray(each(jnp.asarray(points), jax.tree_util.tree_map(lambda *a: jnp.stack(a), *rows)))  # (n, 7)
 
     n_unstable = 0
-    for i in range(len(batch[1])):
-        g0 = growth(np.asarray(phi), i)
+    for i in range(n):
+        g0 = G[i, 0]
         if g0 <= 1.0 / spec.duration:
             np.testing.assert_allclose(J_inf[:, i], J_plain[:, i], rtol=1e-12)
             continue
         n_unstable += 1
-        eps = 1e-4
-        dg = np.array([(growth(np.asarray(phi.at[j].add(eps)), i) - growth(np.asarray(phi.at[j].add(-eps)), i))
-                       / (2 * eps) for j in range(3)])
+        dg = (G[i, 1:4] - G[i, 4:7]) / (2 * eps)
         unit = dg / np.linalg.norm(dg)
         for term in range(2):  # the RMSE and the overdrive
             np.testing.assert_allclose(J_inf[term, i], plain[term, i] * unit, rtol=2e-3,
@@ -194,7 +202,7 @@ def test_stability_informed_gradient(informed):
     ones = jnp.ones(len(batch[1]))
     rev = dataclasses.replace(cfg, mode="reverse")
     d_rev = np.asarray(jax.jit(jax.jacfwd(lambda p: _stabilising(p, rev, setup, config, (ones, ones))[0]))(phi))
-    grows = np.array([growth(np.asarray(phi), i) > 1.0 / spec.duration for i in range(len(batch[1]))])
+    grows = G[:, 0] > 1.0 / spec.duration
     d_fwd = np.where(grows[:, None], J_inf[0] / plain[0][:, None], 0.0)
     assert np.count_nonzero(np.linalg.norm(d_rev, axis=1) > 0.99) == n_unstable
     np.testing.assert_allclose(d_rev, d_fwd, rtol=1e-7, atol=1e-12)

@@ -140,9 +140,13 @@ def test_chattering_start_is_brought_back_on_every_plant(tmp_path):
         axes = jax.tree_util.tree_map(lambda a: 0 if np.ndim(a) else None, r)
         return jax.vmap(lambda *x: stability.loop_growth("pid", *x, spec.config()), in_axes=axes)(*r)
 
+    @jax.jit  # the gains an argument: one program for the start and the result
+    def metrics_of(g):
+        return evaluate("pid", spec.config(), (g, *rows[1:]), sids, cids, seed).metrics
+
     def per_run(gains):
         g = jax.tree_util.tree_map(jnp.asarray, setup.gains("pid")._replace(**gains))
-        m = evaluate("pid", spec.config(), (g, *rows[1:]), sids, cids, seed).metrics
+        m = metrics_of(g)
         growth = growth_of(g, *rows[1:])
         return np.asarray(m.diverged), np.asarray(m.rmse_mm), np.asarray(m.sat_frac), np.asarray(growth)
 
