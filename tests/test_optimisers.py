@@ -99,3 +99,29 @@ def test_a_box_pinned_start_does_not_loop():
     p = problem(f, fg, 2, max_evals=300)
     opt.run("gradient", p, 0, SETTINGS)
     np.testing.assert_allclose(p.best_phi, [10.0, 0.0], atol=1e-3)
+
+
+def test_a_biased_steep_derivative_does_not_stop_the_flat_gains_from_moving():
+    """A windowed field can overstate a steep gain's derivative at the floor of its valley, as
+    on tune_wfc (benchmarks/RESULTS.md): here gain 0 sits at its minimum, its reported
+    derivative is 5, and the other nine fall along a gentle slope (derivative -0.01 each).
+    Along the quasi-Newton direction only steps too short to matter lower the true loss; the
+    gradient's sign, one step for every gain alike, lowers it by 0.004. Without the fallback
+    (sign_step 0) the method stops next to the start."""
+    k = 10
+
+    def f(x):
+        return float(0.5 * x[0] ** 2 - 0.01 * np.sum(x[1:]))
+
+    def fg(x, window):
+        g = np.concatenate([[5.0 + x[0]], np.full(k - 1, -0.01)])  # gain 0's derivative biased by +5
+        return f(x), g
+
+    on = problem(f, fg, k, max_evals=300)
+    opt.run("gradient", on, 0, {**SETTINGS, "sign_step": 0.1})
+    off = problem(f, fg, k, max_evals=300)
+    opt.run("gradient", off, 0, {**SETTINGS, "sign_step": 0.0})
+    assert off.best_f > -1e-6  # along -H g only steps too small to matter helped
+    # one sign step of 0.1 per gain: 9 x 0.001 gained on the slope, 0.005 lost on gain 0's valley wall
+    assert on.best_f == pytest.approx(-0.004, abs=2e-4)
+    assert np.all(on.best_phi[1:] >= 0.1 - 1e-12) and -0.11 < on.best_phi[0] < 0

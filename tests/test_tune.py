@@ -226,6 +226,7 @@ def test_tuned_gains_file_round_trips_into_table(tmp_path, capsys):
     ("stepz = 3", "did you mean 'steps'"),
     ('method = "bfgs"', "allowed: gradient, adam, nelder-mead, cmaes, random"),
     ("budget_s = -5.0", "tune.budget_s = -5.0 is out of range"),
+    ("sign_step = 3.0", "tune.sign_step = 3.0 is out of range"),
 ])
 def test_bad_tune_spec(extra, message):
     text = tune_text("pid")

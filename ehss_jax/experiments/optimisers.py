@@ -31,7 +31,12 @@ linearised loop (``tune._stabilising``). So:
    quasi-Newton step (the gains' scales differ by decades), capped at 2 log units;
 2. each step is tried at 1, 2 and 4 times its length (up to 2 log units), then
    backtracked (x0.3), on the true, full-horizon loss until it lowers it: a misleading
-   gradient costs forward passes, never progress;
+   gradient costs forward passes, never progress. When no trial of the quasi-Newton step
+   lowers it, the gradient's sign is tried the same way (``sign_step`` log units for every
+   gain alike, ``tune.sign_step``): in a badly conditioned valley the quasi-Newton step
+   moves only the gains with large derivatives, and its floor can run along gains whose
+   derivatives are a hundredth of theirs (w/FC's adaptation gains on tune_wfc,
+   benchmarks/RESULTS.md);
 3. continuation: when no step helps (a step under 0.02 log units) or a step gains less
    than 10 %, the window grows 5x, up to the whole horizon, where the gradient is the true
    one (and steps down to 1e-4 are tried). A cycle that ends without improving stops the
@@ -186,6 +191,7 @@ def gradient(p: Problem, rng, settings: dict):
     n = settings["horizon_samples"]
     w0 = max(1, min(n, int(settings["window0_samples"])))
     growth, delta0, delta_max = 5, 0.5, 2.0
+    sign_step = float(settings.get("sign_step", 0.1))  # log units per gain; 0: off
     k = len(p.phi0)
     phi = p.clip(p.phi0)
     f = p.value(phi)
@@ -199,6 +205,20 @@ def gradient(p: Problem, rng, settings: dict):
             grads[key] = p.value_and_grad(phi, w)[1]
         return grads[key]
 
+    def search(d):
+        """The first trial of the ray along d (capped at delta_max) that lowers the true loss."""
+        size = np.linalg.norm(d)
+        if size > delta_max:
+            d = d * (delta_max / size)
+        for t in _ray(np.linalg.norm(d), delta_min, delta_max):
+            cand = p.clip(phi + t * d)
+            if np.array_equal(cand, phi):
+                break  # pinned against the box in this direction
+            fc = p.value(cand)
+            if fc < f:
+                return cand, fc
+        return None, None
+
     while True:
         f_cycle, w = f, w0
         while True:  # one window: BFGS on its gradient field
@@ -211,20 +231,13 @@ def gradient(p: Problem, rng, settings: dict):
             H = np.eye(k) * (delta0 / gn if gn > 0 else 0.0)
             moved_here = False
             while gn > 0:
-                d = -H @ g
-                size = np.linalg.norm(d)
-                if size > delta_max:
-                    d *= delta_max / size
-                moved = False
-                for t in _ray(np.linalg.norm(d), delta_min, delta_max):
-                    cand = p.clip(phi + t * d)
-                    if np.array_equal(cand, phi):
-                        break  # pinned against the box in this direction
-                    fc = p.value(cand)
-                    if fc < f:
-                        moved = True
-                        break
-                if not moved:
+                cand, fc = search(-H @ g)
+                if cand is None and sign_step > 0:
+                    # per-gain scaling: in a valley whose floor runs along gains with tiny
+                    # derivatives (w/FC's adaptation gains), the quasi-Newton step moves
+                    # only the steep ones; the gradient's sign moves every gain alike
+                    cand, fc = search(-sign_step * np.sign(g))
+                if cand is None:
                     break
                 gain = (f - fc) / max(abs(f), 1e-300)
                 phi, f, moved_here, s_ = cand, fc, True, cand - phi

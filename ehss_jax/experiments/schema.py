@@ -151,6 +151,8 @@ TUNE: dict[str, Key] = {
     "starts": Key(list, doc="gains files or shipped sets whose gains are candidate starts"),
     "plants": Key(list, doc="ehss worst output directories whose found plants train too (on every scenario)"),
     "window_s": Key(float, 0.0, 1e4, lo_open=True, doc="shortest sensitivity window of method gradient [s]"),
+    "sign_step": Key(float, 0.0, 2.0, doc="method gradient: the gradient's-sign step per gain tried when the "
+                     "quasi-Newton step fails [log units]; 0: off"),
     "stability": Key(bool, doc="method gradient: an unstable run's gradient is its linearised loop's stabilising direction"),
 }
 
