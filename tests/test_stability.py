@@ -165,9 +165,7 @@ def test_stability_informed_gradient(informed):
     config = spec.config()
 
     n = len(batch[1])
-    rows = [jax.tree_util.tree_map(lambda a: a[i] if np.ndim(a) else a, setup) for i in range(n)]
 
-    @jax.jit
     def growth_of(p, row):
         g = PIDGains(kp=jnp.exp(p[0]), ki=jnp.exp(p[1]), kd=jnp.exp(p[2]), tf=0.002)
         return stab.loop_growth("pid", g, row.params, row.scenario, row.model, config)
@@ -175,8 +173,9 @@ def test_stability_informed_gradient(informed):
     # every run at phi and at phi +- eps along each gain, in one call (7 x n single-run growths)
     eps = 1e-4
     points = np.concatenate([np.asarray(phi)[None], np.asarray(phi) + eps * np.eye(3), np.asarray(phi) - eps * np.eye(3)])
-    each = jax.jit(jax.vmap(jax.vmap(growth_of, in_axes=(0, None)), in_axes=(None, 0)))
-    G = np.asarray(each(jnp.asarray(points), jax.tree_util.tree_map(lambda *a: jnp.stack(a), *rows)))  # (n, 7)
+    axes = jax.tree_util.tree_map(lambda a: 0 if np.ndim(a) else None, setup)  # per-run fields, shared ones
+    each = jax.jit(jax.vmap(jax.vmap(growth_of, in_axes=(0, None)), in_axes=(None, axes)))
+    G = np.asarray(each(jnp.asarray(points), setup))  # (n, 7)
 
     n_unstable = 0
     for i in range(n):

@@ -206,7 +206,9 @@ def gradient(p: Problem, rng, settings: dict):
         return grads[key]
 
     def search(d):
-        """The first trial of the ray along d (capped at delta_max) that lowers the true loss."""
+        """(point, loss) of the first trial of the ray along d (capped at delta_max) that lowers
+        the true loss below f, from the current phi, down to the current window's delta_min;
+        (None, None) if none does."""
         size = np.linalg.norm(d)
         if size > delta_max:
             d = d * (delta_max / size)

@@ -317,6 +317,11 @@ def _tail_only(cfg: TuneConfig) -> bool:
     return cfg.loss == "cvar" and cfg.effort_weight <= 0
 
 
+def _stability_informed(cfg: TuneConfig) -> bool:
+    """Whether the run's gradients are stability-informed (:func:`_stabilising`): method gradient only."""
+    return cfg.stability and cfg.method == "gradient"
+
+
 def _rows_with_derivative(r, over, cfg: TuneConfig):
     """(needed, tail) per run. The CVaR averages the tail; with no effort term a run outside
     it enters the loss only through its overdrive, whose derivative is zero while its valve
@@ -474,7 +479,7 @@ def _memory(compiled) -> int | None:
 def _grad_fn(spec: Spec, cfg: TuneConfig, config: SimConfig):
     """(phi, batch, window) -> (loss, gradient), forward or reverse mode; stability-informed
     for method gradient with ``cfg.stability``."""
-    loss = make_loss(spec, cfg, config, stability=cfg.stability and cfg.method == "gradient")
+    loss = make_loss(spec, cfg, config, stability=_stability_informed(cfg))
     if cfg.mode == "forward":
         def fg(phi, batch, window):
             g, aux = jax.jacfwd(loss, has_aux=True)(phi, batch, window)
@@ -515,7 +520,7 @@ def tail_gradient(spec: Spec, cfg: TuneConfig, config: SimConfig, n: int):
     if m >= n:
         return None
     runs = make_runs(spec, cfg, config)
-    stability = cfg.stability and cfg.method == "gradient"
+    stability = _stability_informed(cfg)
 
     def part(phi, sub, tail, window):
         terms, _ = runs(phi, sub, window, stability)
@@ -542,7 +547,7 @@ def nominal_grad_cost(cfg: TuneConfig) -> float:
     two forward passes) make 4; the stability analysis of method gradient (``cfg.stability``)
     is charged one more. ``run_tune`` also measures the ratio and reports both."""
     base = 1.0 + len(cfg.gains) if cfg.mode == "forward" else 4.0
-    return base + (1.0 if cfg.stability and cfg.method == "gradient" else 0.0)
+    return base + (1.0 if _stability_informed(cfg) else 0.0)
 
 
 def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print, quiet: bool = False) -> dict:
