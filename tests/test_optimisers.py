@@ -125,3 +125,46 @@ def test_a_biased_steep_derivative_does_not_stop_the_flat_gains_from_moving():
     # one sign step of 0.1 per gain: 9 x 0.001 gained on the slope, 0.005 lost on gain 0's valley wall
     assert on.best_f == pytest.approx(-0.004, abs=2e-4)
     assert np.all(on.best_phi[1:] >= 0.1 - 1e-12) and -0.11 < on.best_phi[0] < 0
+
+
+def test_where_the_first_field_misleads_the_second_takes_over():
+    """Two gradient fields of one loss (tune: stability-informed, then plain pathwise). Here
+    the first is the true gradient while the loss is above 1 and points uphill below it, as
+    a stabilising direction does once the loop it stabilises no longer sets the error. Where
+    neither of its steps lowers the loss the method tries the second field, which is right
+    everywhere, and keeps it; without the second field it stops below 1, far from the
+    minimum. A gradient of the second field costs its own price."""
+    c, w = np.array([2.0, -1.0]), np.array([1.0, 4.0])
+    calls = {"f": 0, "fg": 0, "alt": 0}
+
+    def f(x):
+        calls["f"] += 1
+        return float(np.sum(w * (x - c) ** 2))
+
+    def value(x):
+        return float(np.sum(w * (x - c) ** 2))
+
+    def fg(x, window):
+        calls["fg"] += 1
+        g = 2 * w * (x - c)
+        return value(x), (g if value(x) > 1.0 else -g)
+
+    def fg_alt(x, window):
+        calls["alt"] += 1
+        return value(x), 2 * w * (x - c)
+
+    on = problem(f, fg, 2, fg_alt=fg_alt, grad_cost_alt=4.0)
+    opt.run("gradient", on, 0, SETTINGS)
+    assert on.best_f < 1e-8
+    np.testing.assert_allclose(on.best_phi, c, atol=1e-4)
+    assert on.n_gradient_alt == calls["alt"] > 0 and on.n_gradient == calls["fg"] + calls["alt"]
+    assert on.evals == calls["f"] + 5.0 * calls["fg"] + 4.0 * calls["alt"]
+    # it stays with the field that gives steps: the first field is asked again only where the
+    # second one's steps fail too (at the minimum), not at every step
+    assert calls["fg"] <= 2 + sum(h["train_loss"] > 1.0 for h in on.history if h["kind"] == "gradient")
+
+    off = problem(value, fg, 2)
+    opt.run("gradient", off, 0, SETTINGS)
+    assert 1e-3 < off.best_f <= 1.0
+    with pytest.raises(ValueError, match="no second gradient field"):
+        off.value_and_grad(np.zeros(2), alt=True)

@@ -227,6 +227,7 @@ def test_tuned_gains_file_round_trips_into_table(tmp_path, capsys):
     ('method = "bfgs"', "allowed: gradient, adam, nelder-mead, cmaes, random"),
     ("budget_s = -5.0", "tune.budget_s = -5.0 is out of range"),
     ("sign_step = 3.0", "tune.sign_step = 3.0 is out of range"),
+    ("pathwise_fallback = 1", "tune.pathwise_fallback: expected"),
 ])
 def test_bad_tune_spec(extra, message):
     text = tune_text("pid")

@@ -37,7 +37,15 @@ linearised loop (``tune._stabilising``). So:
    moves only the gains with large derivatives, and its floor can run along gains whose
    derivatives are a hundredth of theirs (w/FC's adaptation gains on tune_wfc,
    benchmarks/RESULTS.md);
-3. continuation: when no step helps (a step under 0.02 log units) or a step gains less
+3. two gradient fields, where the problem has a second one (``Problem.fg_alt``: tune's
+   plain pathwise gradient beside its stability-informed one): when neither step of the
+   field in use lowers the loss, the other field is tried from a fresh quasi-Newton start,
+   and the method stays with whichever gave the last step. The stability-informed field
+   is right where a run's instability sets its error (a chattering start); the pathwise
+   one where the linearisation flags runs that track well (w/FC's designs near the
+   optimum: of ten points on tune_wfc the pathwise direction descended further at six,
+   benchmarks/RESULTS.md, session 11);
+4. continuation: when no step helps (a step under 0.02 log units) or a step gains less
    than 10 %, the window grows 5x, up to the whole horizon, where the gradient is the true
    one (and steps down to 1e-4 are tried). A cycle that ends without improving stops the
    method (converged), otherwise a new cycle starts from the shortest window.
@@ -46,7 +54,9 @@ What was tried and dropped (measured in benchmarks/RESULTS.md): a normalised,
 RMS-preconditioned gradient step in place of BFGS (slower in curved valleys);
 Levenberg-Marquardt on the worst runs' windowed sensitivities (it drove the derivative
 gain into a poor basin); full-horizon gradients with Adam (the earlier tuner, method
-``adam``).
+``adam``); keeping the BFGS estimate across windows and cycles (every step then succeeds,
+but they shrink along the CVaR's kinks: tune_wfc 0.139 and 0.119 against 0.048 and 0.034
+on two seeds).
 
 Assumption: the loss is a deterministic function of ``phi`` (common random numbers:
 the batch fixes every row's noise), so comparing two loss values is meaningful.
@@ -75,11 +85,15 @@ class Problem:
         f: ``phi -> float`` training loss (forward pass).
         fg: ``(phi, window) -> (float, gradient)``; ``window`` in samples, or None for the
             whole horizon.
+        fg_alt: optionally a second gradient field of the same loss, same signature (the
+            plain pathwise gradient where ``fg`` is stability-informed); method gradient
+            tries it where ``fg``'s steps fail.
         lo, hi: the box in log-gain space.
         phi0: the start.
         grad_cost: forward-pass equivalents charged per gradient evaluation.
-        grad_cost_of: optional ``phi -> cost``, where the price varies (a gradient from part of
-            the batch costs that part of a whole one).
+        grad_cost_of: optional ``(phi, alt) -> cost``, where the price varies (a gradient from part of
+            the batch costs that part of a whole one; ``alt``: of ``fg_alt``).
+        grad_cost_alt: the price of ``fg_alt``'s gradient where ``grad_cost_of`` is not given.
         runs: closed loops in one evaluation of the training batch.
         budget_s, max_evals: the budget (None: unbounded; one of them must be set).
         on_checkpoint: called with the problem every ``checkpoint_every_s`` seconds
@@ -95,7 +109,10 @@ class Problem:
     runs: int
     budget_s: float | None = None
     max_evals: float | None = None
-    grad_cost_of: object = None  # phi -> the price of the gradient there, where it varies (else grad_cost)
+    grad_cost_of: object = None  # (phi, alt) -> the price of the gradient there, where it varies (else grad_cost)
+    fg_alt: object = None
+    grad_cost_alt: float | None = None
+    n_gradient_alt: int = 0
     starts: list = field(default_factory=list)  # further candidate starts (log gains) besides phi0
     on_checkpoint: object = None
     checkpoint_every_s: float | None = None
@@ -170,18 +187,26 @@ class Problem:
         self._recent[key] = v
         return v
 
-    def value_and_grad(self, phi, window=None):
-        """(loss, gradient) at ``phi``; ``grad_cost`` evaluations (``grad_cost_of(phi)`` where
-        given). Non-finite entries are zeroed."""
+    def value_and_grad(self, phi, window=None, alt=False):
+        """(loss, gradient) at ``phi``, of ``fg`` (of ``fg_alt`` with ``alt``); ``grad_cost``
+        evaluations (``grad_cost_alt``; ``grad_cost_of(phi, alt)`` where given). Non-finite
+        entries are zeroed."""
         phi = self.clip(phi)
-        cost = self.grad_cost if self.grad_cost_of is None else float(self.grad_cost_of(phi))
+        if alt and self.fg_alt is None:
+            raise ValueError("this problem has no second gradient field (fg_alt)")
+        if self.grad_cost_of is not None:
+            cost = float(self.grad_cost_of(phi, alt))
+        else:
+            cost = self.grad_cost_alt if alt and self.grad_cost_alt is not None else self.grad_cost
         self._charge(cost)
-        v, g = self.fg(phi, window)
+        v, g = (self.fg_alt if alt else self.fg)(phi, window)
         g = np.asarray(g, dtype=float)
         g = np.where(np.isfinite(g), g, 0.0)
         self.evals += cost
         self.n_gradient += 1
-        return self._seen(phi, float(v), "gradient", window, float(np.linalg.norm(g))), g
+        self.n_gradient_alt += int(alt)
+        return self._seen(phi, float(v), "gradient_alt" if alt else "gradient", window,
+                          float(np.linalg.norm(g))), g
 
 
 # --- methods: each runs until the budget raises Exhausted (or it converges) -------------
@@ -192,17 +217,19 @@ def gradient(p: Problem, rng, settings: dict):
     w0 = max(1, min(n, int(settings["window0_samples"])))
     growth, delta0, delta_max = 5, 0.5, 2.0
     sign_step = float(settings.get("sign_step", 0.1))  # log units per gain; 0: off
+    switch = p.fg_alt is not None and bool(settings.get("switch", True))
+    alt = False  # the field in use: fg, or fg_alt; it stays with whichever last gave a step
     k = len(p.phi0)
     phi = p.clip(p.phi0)
     f = p.value(phi)
-    grads = {}  # (phi bytes, window) -> gradient: a cycle that returns to a point reuses its fields
+    grads = {}  # (phi bytes, window, field) -> gradient: a cycle that returns to a point reuses its fields
 
-    def grad_at(phi, w):
-        key = (phi.tobytes(), w)
+    def grad_at(phi, w, alt):
+        key = (phi.tobytes(), w, alt)
         if key not in grads:
             if len(grads) > 32:
                 grads.pop(next(iter(grads)))
-            grads[key] = p.value_and_grad(phi, w)[1]
+            grads[key] = p.value_and_grad(phi, w, alt=alt)[1]
         return grads[key]
 
     def search(d):
@@ -228,10 +255,10 @@ def gradient(p: Problem, rng, settings: dict):
             # A windowed field is biased: below a 2 % step or a 10 % gain its detail is not
             # worth forward passes, and the window grows. The full horizon's is the true one.
             delta_min, slow = (1e-4, 0.0) if full else (0.02, 0.1)
-            g = grad_at(phi, None if full else w)
+            g = grad_at(phi, None if full else w, alt)
             gn = np.linalg.norm(g)
             H = np.eye(k) * (delta0 / gn if gn > 0 else 0.0)
-            moved_here = False
+            moved_here, failed_here = False, set()
             while gn > 0:
                 cand, fc = search(-H @ g)
                 if cand is None and sign_step > 0:
@@ -239,13 +266,23 @@ def gradient(p: Problem, rng, settings: dict):
                     # derivatives (w/FC's adaptation gains), the quasi-Newton step moves
                     # only the steep ones; the gradient's sign moves every gain alike
                     cand, fc = search(-sign_step * np.sign(g))
+                if cand is None and switch and (not alt) not in failed_here:
+                    # neither step of this field lowers the loss here: the other field, from
+                    # a fresh quasi-Newton start (neither is right everywhere: the module docstring)
+                    failed_here.add(alt)
+                    alt = not alt
+                    g = grad_at(phi, None if full else w, alt)
+                    gn = np.linalg.norm(g)
+                    H = np.eye(k) * (delta0 / gn if gn > 0 else 0.0)
+                    continue
                 if cand is None:
                     break
+                failed_here.clear()
                 gain = (f - fc) / max(abs(f), 1e-300)
                 phi, f, moved_here, s_ = cand, fc, True, cand - phi
                 if gain < slow:
                     break  # the window's field has little more to give
-                g_new = grad_at(phi, None if full else w)
+                g_new = grad_at(phi, None if full else w, alt)
                 y = g_new - g
                 g = g_new
                 sy = float(s_ @ y)

@@ -154,6 +154,8 @@ TUNE: dict[str, Key] = {
     "sign_step": Key(float, 0.0, 2.0, doc="method gradient: the gradient's-sign step per gain tried when the "
                      "quasi-Newton step fails [log units]; 0: off"),
     "stability": Key(bool, doc="method gradient: an unstable run's gradient is its linearised loop's stabilising direction"),
+    "pathwise_fallback": Key(bool, doc="method gradient with stability: where the stability-informed gradient's steps "
+                             "fail, the plain pathwise gradient is tried (and kept while it gives steps)"),
 }
 
 # CLI-only settings, with the same kind of key

@@ -26,6 +26,10 @@ method and its budget. The procedure:
    guarded in the model itself. Method gradient with ``stability`` (the default) makes it
    stability-informed: a run whose frozen linearised loop grows (:mod:`ehss_jax.stability`)
    takes its stabilising direction instead of its pathwise derivative (:func:`_stabilising`).
+   With ``pathwise_fallback`` (the default) the plain pathwise gradient is the method's
+   second field: the frozen linearisation is only a proxy (on w/FC a third of the runs at
+   good designs grow by it with RMSEs of 0.03 mm), so where the informed field's steps fail
+   the plain one is tried, and kept while it gives steps (benchmarks/RESULTS.md, session 11).
 5. Candidate starts (``starts``: gains files or shipped sets): each is evaluated once on
    the training batch, charged to the budget, and the method begins from the best of
    them and ``init``. A BSC design is also a w/FC start, through the nesting (w/FC with
@@ -92,6 +96,7 @@ class TuneConfig:
     window_s: float = 0.1
     sign_step: float = 0.1  # method gradient: the sign step per gain when the quasi-Newton step fails
     stability: bool = True  # method gradient: stability-informed per-run gradients (make_runs)
+    pathwise_fallback: bool = True  # method gradient with stability: the plain gradient where the informed one fails
     corners: bool = False
     validation_corners: bool = False  # the verdict covers the box's directed corners too
     starts: list = field(default_factory=list)  # [(label, {gain: value})]: candidate starts besides init
@@ -476,10 +481,10 @@ def _memory(compiled) -> int | None:
         return None
 
 
-def _grad_fn(spec: Spec, cfg: TuneConfig, config: SimConfig):
+def _grad_fn(spec: Spec, cfg: TuneConfig, config: SimConfig, stability: bool | None = None):
     """(phi, batch, window) -> (loss, gradient), forward or reverse mode; stability-informed
-    for method gradient with ``cfg.stability``."""
-    loss = make_loss(spec, cfg, config, stability=_stability_informed(cfg))
+    for method gradient with ``cfg.stability`` (``stability`` True/False: regardless)."""
+    loss = make_loss(spec, cfg, config, stability=_stability_informed(cfg) if stability is None else stability)
     if cfg.mode == "forward":
         def fg(phi, batch, window):
             g, aux = jax.jacfwd(loss, has_aux=True)(phi, batch, window)
@@ -500,7 +505,7 @@ def _gather(batch, idx):
     return sub, sids[idx], cids[idx], seed
 
 
-def tail_gradient(spec: Spec, cfg: TuneConfig, config: SimConfig, n: int):
+def tail_gradient(spec: Spec, cfg: TuneConfig, config: SimConfig, n: int, stability: bool | None = None):
     """``(m, fg)``: the loss's gradient from a sub-batch of m of the n training runs, or None.
 
     With the CVaR and no effort term only the tail and the overdriven runs have a
@@ -511,7 +516,7 @@ def tail_gradient(spec: Spec, cfg: TuneConfig, config: SimConfig, n: int):
     other rows padding with no derivative (:func:`plan_rows`). m is fixed (the tail plus an
     eighth of the batch for overdriven runs), so one program serves every step; a step whose
     needed runs do not fit takes the whole batch's gradient. Half the runs of an alpha = 0.5
-    CVaR: about 0.6 of the price.
+    CVaR: about 0.6 of the price. Stability-informed as :func:`_grad_fn`.
     """
     if not _tail_only(cfg):
         return None
@@ -520,7 +525,7 @@ def tail_gradient(spec: Spec, cfg: TuneConfig, config: SimConfig, n: int):
     if m >= n:
         return None
     runs = make_runs(spec, cfg, config)
-    stability = _stability_informed(cfg)
+    stability = _stability_informed(cfg) if stability is None else stability
 
     def part(phi, sub, tail, window):
         terms, _ = runs(phi, sub, window, stability)
@@ -541,13 +546,19 @@ def plan_rows(needed, m: int):
     return np.sort(np.concatenate([idx, np.flatnonzero(~needed)[:m - len(idx)]]))
 
 
-def nominal_grad_cost(cfg: TuneConfig) -> float:
+def nominal_grad_cost(cfg: TuneConfig, informed: bool | None = None) -> float:
     """Forward-pass equivalents charged per gradient: 1 + one per tangent in forward mode;
     in reverse mode the checkpointed forward, its recomputation and the adjoint sweep (about
-    two forward passes) make 4; the stability analysis of method gradient (``cfg.stability``)
-    is charged one more. ``run_tune`` also measures the ratio and reports both."""
+    two forward passes) make 4; the stability analysis of method gradient (``cfg.stability``;
+    ``informed`` True/False: regardless) is charged one more. ``run_tune`` also measures the
+    ratio and reports both."""
     base = 1.0 + len(cfg.gains) if cfg.mode == "forward" else 4.0
-    return base + (1.0 if _stability_informed(cfg) else 0.0)
+    return base + (1.0 if (_stability_informed(cfg) if informed is None else informed) else 0.0)
+
+
+def _pathwise_fallback(cfg: TuneConfig) -> bool:
+    """Whether method gradient has the plain pathwise gradient as its second field."""
+    return _stability_informed(cfg) and cfg.pathwise_fallback
 
 
 def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print, quiet: bool = False) -> dict:
@@ -582,28 +593,55 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
     t0 = time.perf_counter()
     fwd_train_c = jax.jit(f_loss).lower(jnp.asarray(phi0, dtype), train).compile()
     fwd_val_c = jax.jit(f_loss).lower(jnp.asarray(phi0, dtype), val).compile()
-    grad_c, grad_cost_measured = None, None
+    grad_cost_measured, compile_s = None, 0.0
     n_steps = spec.n_steps
+    problem = None
+
+    def later(fn, *example):
+        """``fn`` compiled on first need, outside the method's budget like every compile."""
+        box = []
+
+        def get():
+            nonlocal compile_s
+            if not box:
+                t = time.perf_counter()
+                box.append(fn.lower(*example).compile())
+                dt = time.perf_counter() - t
+                compile_s += dt
+                if problem is not None:
+                    problem.t0 += dt
+            return box[0]
+        return get
+
     # method gradient with a CVaR: each gradient from the runs that have a derivative
     # (tail_gradient), planned from the forward pass at the same point, which the method
-    # always evaluates first; the whole batch's program is compiled only if a plan fails
-    tail = tail_gradient(spec, cfg, config, n_train) if cfg.method == "gradient" else None
-    full_fg = jax.jit(_grad_fn(spec, cfg, config)) if gradient_based else None
-    sub_c = None
-    if tail is not None:
-        m_rows = tail[0]
-        sub0 = (_gather(train, np.arange(m_rows)), jnp.zeros(m_rows, bool))  # a sub-batch of the program's shape
-        sub_c = jax.jit(tail[1]).lower(jnp.asarray(phi0, dtype), *sub0, jnp.int32(n_steps)).compile()
-    elif gradient_based:
-        grad_c = full_fg.lower(jnp.asarray(phi0, dtype), train, jnp.int32(n_steps)).compile()
+    # always evaluates first; the whole batch's program is compiled only if a plan fails.
+    # With the pathwise fallback a second field (alt): the plain gradient, compiled on first use.
+    fields = ([False, True] if _pathwise_fallback(cfg) else [False]) if gradient_based else []
+    informed_of = {False: _stability_informed(cfg), True: False}
+    progs, m_rows, sub0 = {}, None, None
+    for alt in fields:
+        tail = tail_gradient(spec, cfg, config, n_train, informed_of[alt]) if cfg.method == "gradient" else None
+        full = later(jax.jit(_grad_fn(spec, cfg, config, informed_of[alt])), jnp.asarray(phi0, dtype), train,
+                     jnp.int32(n_steps))
+        sub = None
+        if tail is not None:
+            m_rows = tail[0]
+            sub0 = (_gather(train, np.arange(m_rows)), jnp.zeros(m_rows, bool))  # a sub-batch of the program's shape
+            sub = later(jax.jit(tail[1]), jnp.asarray(phi0, dtype), *sub0, jnp.int32(n_steps))
+        progs[alt] = {"sub": sub, "full": full}
+    if gradient_based:  # the first field's program the steps use, compiled now
+        first = progs[False]["sub"] or progs[False]["full"]
+        first()
     compile_s = time.perf_counter() - t0
-    mem = {"step_bytes": _memory(grad_c or sub_c) if gradient_based else None, "forward_bytes": _memory(fwd_train_c)}
+    mem = {"step_bytes": _memory(first()) if gradient_based else None, "forward_bytes": _memory(fwd_train_c)}
     seen = {}  # phi bytes -> (loss, needed runs, tail runs) of recent forward passes
     tail_stats = {"gradients_from_tail": 0, "gradients_whole_batch": 0}
+    has_tail = gradient_based and progs[False]["sub"] is not None
 
     def f_train(phi):
         v, aux = fwd_train_c(jnp.asarray(phi, dtype), train)
-        if sub_c is not None:
+        if has_tail:
             if len(seen) > 16:
                 seen.pop(next(iter(seen)))
             seen[np.asarray(phi, float).tobytes()] = (float(v), np.asarray(aux["rows"]["needed"]),
@@ -611,31 +649,26 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
         return float(v)
 
     def plan(phi):
-        hit = seen.get(np.asarray(phi, float).tobytes()) if sub_c is not None else None
+        hit = seen.get(np.asarray(phi, float).tobytes()) if has_tail else None
         idx = plan_rows(hit[1], m_rows) if hit is not None else None
         return (hit, idx) if idx is not None else None
 
-    def grad_cost_of(phi):
-        return nominal_grad_cost(cfg) * (m_rows / n_train if plan(phi) is not None else 1.0)
+    def grad_cost_of(phi, alt=False):
+        return nominal_grad_cost(cfg, informed_of[alt]) * (m_rows / n_train if plan(phi) is not None else 1.0)
 
-    def fg_train(phi, window):
-        nonlocal grad_c, compile_s
-        w = jnp.int32(n_steps if window is None else window)
-        pl = plan(phi)
-        if pl is not None:
-            (v, _, tail_rows), idx = pl
-            g = sub_c(jnp.asarray(phi, dtype), _gather(train, idx), jnp.asarray(tail_rows[idx]), w)
-            tail_stats["gradients_from_tail"] += 1
-            return v, np.asarray(g)
-        if grad_c is None:  # compiled on first need, outside the method's budget like all compiles
-            t = time.perf_counter()
-            grad_c = full_fg.lower(jnp.asarray(phi0, dtype), train, jnp.int32(n_steps)).compile()
-            dt = time.perf_counter() - t
-            compile_s += dt
-            problem.t0 += dt
-        v, g = grad_c(jnp.asarray(phi, dtype), train, w)
-        tail_stats["gradients_whole_batch"] += 1
-        return float(v), np.asarray(g)
+    def field(alt):
+        def fg_train(phi, window):
+            w = jnp.int32(n_steps if window is None else window)
+            pl = plan(phi)
+            if pl is not None:
+                (v, _, tail_rows), idx = pl
+                g = progs[alt]["sub"]()(jnp.asarray(phi, dtype), _gather(train, idx), jnp.asarray(tail_rows[idx]), w)
+                tail_stats["gradients_from_tail"] += 1
+                return v, np.asarray(g)
+            v, g = progs[alt]["full"]()(jnp.asarray(phi, dtype), train, w)
+            tail_stats["gradients_whole_batch"] += 1
+            return float(v), np.asarray(g)
+        return fg_train
 
     def f_val(phi):
         return float(fwd_val_c(jnp.asarray(phi, dtype), val)[0])
@@ -648,10 +681,10 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
         t = time.perf_counter(); fwd_train_c(jnp.asarray(phi0, dtype), train)[0].block_until_ready()
         tf = time.perf_counter() - t
         t = time.perf_counter()
-        if sub_c is not None:  # the price of the program the steps use: m of the n runs
-            jax.block_until_ready(sub_c(jnp.asarray(phi0, dtype), *sub0, jnp.int32(n_steps)))
+        if has_tail:  # the price of the program the steps use: m of the n runs
+            jax.block_until_ready(first()(jnp.asarray(phi0, dtype), *sub0, jnp.int32(n_steps)))
         else:
-            jax.block_until_ready(grad_c(jnp.asarray(phi0, dtype), train, jnp.int32(n_steps)))
+            jax.block_until_ready(first()(jnp.asarray(phi0, dtype), train, jnp.int32(n_steps)))
         grad_cost_measured = (time.perf_counter() - t) / max(tf, 1e-9)
     start_train, start_val = aux_of(phi0, "train"), aux_of(phi0, "val")
     validations = []
@@ -673,8 +706,10 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
     if cfg.method == "adam" and budget_s is None and max_evals is None:
         max_evals = cfg.steps * nominal_grad_cost(cfg) + 1
     problem = optimisers.Problem(
-        f=f_train, fg=fg_train, lo=lo, hi=hi, phi0=phi0, grad_cost=nominal_grad_cost(cfg), runs=n_train,
-        grad_cost_of=grad_cost_of if sub_c is not None else None,
+        f=f_train, fg=field(False) if gradient_based else None, lo=lo, hi=hi, phi0=phi0,
+        fg_alt=field(True) if True in progs else None,
+        grad_cost=nominal_grad_cost(cfg), grad_cost_alt=nominal_grad_cost(cfg, False), runs=n_train,
+        grad_cost_of=grad_cost_of if has_tail else None,
         starts=[np.log([g[n] for n in cfg.gains]) for _, g in cfg.starts],
         budget_s=budget_s, max_evals=max_evals, on_checkpoint=validate,
         checkpoint_every_s=budget_s / 10 if budget_s else None,
@@ -720,8 +755,9 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
         "validation_before": start_val["loss"], "validation_after": end_val, "best_step": best_step,
         "steps_run": len(problem.history), "evaluations": problem.evals, "forward_passes": problem.n_forward,
         "gradients": problem.n_gradient, "grad_cost_nominal": problem.grad_cost if gradient_based else None,
-        "gradient_rows": m_rows if sub_c is not None else (n_train if gradient_based else None),
-        **(tail_stats if sub_c is not None else {}),
+        "gradient_rows": m_rows if has_tail else (n_train if gradient_based else None),
+        **(tail_stats if has_tail else {}),
+        **({"gradients_pathwise": problem.n_gradient_alt} if True in progs else {}),
         "grad_cost_measured": grad_cost_measured, "closed_loops_spent": spent_loops,
         "variations_spent": int(round(spent_loops)),
         "wall_s": wall, "compile_s": compile_s, "peak_bytes_step": mem["step_bytes"],
