@@ -85,19 +85,66 @@ def test_tuning_lowers_the_loss_and_is_reproducible(tmp_path):
     a = run_tune(spec, cfg, tmp_path / "a", log=lambda s: None)
     assert a["method"] == "gradient" and a["gradients"] >= 2
     assert a["gradient_rows"] == 5 and a["gradients_from_tail"] + a["gradients_whole_batch"] == a["gradients"]
-    assert a["evaluations"] == pytest.approx(a["forward_passes"] + a["grad_cost_nominal"] *
-                                             (5 / 8 * a["gradients_from_tail"] + a["gradients_whole_batch"]))
+    # each evaluation charged at its price: a forward pass 1, a gradient its nominal price
+    # (1 + 3 tangents + 1 for the linearisation) or 5/8 of it from the tail; a gradient of the
+    # pathwise field has no linearisation to pay for
+    hist = pd.read_parquet(tmp_path / "a" / "history.parquet")
+    c = a["grad_cost_nominal"]
+    assert c == 5.0
+    price = {"forward": (1.0,), "gradient": (5 / 8 * c, c), "gradient_alt": (5 / 8 * (c - 1), c - 1)}
+    spent = np.diff(hist["evaluations"].to_numpy())
+    for kind, e in zip(hist["kind"].to_numpy()[1:], spent):
+        assert any(e == pytest.approx(q) for q in price[kind]), (kind, e)
+    assert a["evaluations"] == pytest.approx(spent.sum())
+    assert (hist["kind"] == "gradient_alt").sum() == a["gradients_pathwise"]
     assert a["loss_after"] < 0.5 * a["loss_before"]
     assert a["validation_after"] < 0.5 * a["validation_before"]
     assert a["gains_after"]["kp"] > 60.0  # a weak P-loop needs more gain
     assert a["evaluations"] <= 40  # the budget holds, a gradient counted at its nominal price
-    hist = pd.read_parquet(tmp_path / "a" / "history.parquet")
     assert len(hist) == a["steps_run"] + 1 and np.isfinite(hist["train_loss"]).all()
     assert hist["best_train_loss"].is_monotonic_decreasing
     assert hist["train_loss"].min() == pytest.approx(a["loss_after"], rel=1e-6)
     assert hist["val_loss"].notna().sum() >= 3
     b = run_tune(spec, cfg, tmp_path / "b", log=lambda s: None)
     assert a["gains_after"] == b["gains_after"]  # same seed, same budget in evaluations: bit for bit
+
+
+def test_the_second_field_is_the_plain_pathwise_gradient(tmp_path, monkeypatch):
+    """Method gradient's two fields as run_tune builds them, at a start where every loop grows
+    (so the stability-informed field differs from the plain one): the second field is the
+    plain pathwise gradient of the same CVaR (jax.jacfwd of the whole batch's loss without
+    the linearisation, here) and charged its own price, 1 + 3 tangents against the informed
+    field's 5. Every valve is overdriven at this start, so every run has a derivative and
+    both come from the whole batch (the tail's sub-batch holds 5 of the 8 runs)."""
+    from ehss_jax.experiments import optimisers
+
+    text = tune_text("pid", tune_extra='loss = "cvar"\nalpha = 0.5\nmax_evals = 20\n'
+                                       "[tune.init]\nkp = 3e4\nki = 3e6\nkd = 30.0",
+                     head_extra="[sampling]\nn = 4\n[params.plant]\n"
+                                "m = { dist = \"loguniform\", low = 30.0, high = 120.0 }")
+    spec, cfg = spec_and_cfg(text)
+    seen, real = {}, optimisers.RUNNERS["gradient"]
+
+    def spy(p, rng, settings):  # both fields at the start, then the method itself
+        phi = p.clip(p.phi0)
+        p.value(phi)  # the forward pass that plans the tail's sub-batch
+        e0 = p.evals
+        seen["informed"] = p.value_and_grad(phi)[1]
+        e1 = p.evals
+        seen["plain"] = p.value_and_grad(phi, alt=True)[1]
+        seen["prices"] = (e1 - e0, p.evals - e1)
+        return real(p, rng, settings)
+
+    monkeypatch.setitem(optimisers.RUNNERS, "gradient", spy)
+    info = run_tune(spec, cfg, tmp_path, log=lambda s: None)
+    batch = make_batch(spec, spec.seed, spec.n_samples)
+    plain = make_loss(spec, cfg, spec.config(), stability=False)
+    phi0 = jnp.log(jnp.array([cfg.init[n] for n in cfg.gains]))
+    ref = np.asarray(jax.jit(jax.jacfwd(lambda p: plain(p, batch)[0]))(phi0))
+    np.testing.assert_allclose(seen["plain"], ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())
+    assert np.linalg.norm(seen["informed"] - ref) > 0.1 * np.linalg.norm(ref)  # the other field
+    assert seen["prices"] == (5.0, 4.0)
+    assert info["gradients_pathwise"] >= 1 and info["gradient_rows"] == 5 and info["gradients_whole_batch"] >= 2
 
 
 @pytest.mark.parametrize("method", ["adam", "nelder-mead", "cmaes", "random"])
@@ -155,7 +202,7 @@ def test_chattering_start_is_brought_back_on_every_plant(tmp_path):
     info = run_tune(spec, cfg, tmp_path / "u", log=lambda s: None)
     hist = pd.read_parquet(tmp_path / "u" / "history.parquet")
     assert np.isfinite(hist["train_loss"]).all() and all(np.isfinite(v) for v in info["gains_after"].values())
-    assert np.isfinite(hist.loc[hist["kind"] == "gradient", "grad_norm"]).all()
+    assert np.isfinite(hist.loc[hist["kind"].str.startswith("gradient"), "grad_norm"]).all()
     d1, r1, s1, g1 = per_run(info["gains_after"])
     assert not np.any(d1)
     assert np.all(g1 < 1.0 / spec.duration)  # every plant's loop is stable
