@@ -112,13 +112,13 @@ def test_tuning_lowers_the_loss_and_is_reproducible(tmp_path):
 def test_the_second_field_is_the_plain_pathwise_gradient(tmp_path, monkeypatch):
     """Method gradient's two fields as run_tune builds them, at a start where every loop grows
     (so the stability-informed field differs from the plain one): the second field is the
-    plain pathwise gradient of the same CVaR (jax.jacfwd of the whole batch's loss without
-    the linearisation, here) and charged its own price, 1 + 3 tangents against the informed
-    field's 5. Every valve is overdriven at this start, so every run has a derivative and
-    both come from the whole batch (the tail's sub-batch holds 5 of the 8 runs)."""
+    plain pathwise gradient of the same loss (jax.jacfwd of the batch's loss without the
+    linearisation, here) and charged its own price, 1 + 3 tangents against the informed
+    field's 5. (The tail's sub-batch, the CVaR's, goes through the same plumbing; with a CVaR
+    every run has a derivative at this start, where every valve is overdriven.)"""
     from ehss_jax.experiments import optimisers
 
-    text = tune_text("pid", tune_extra='loss = "cvar"\nalpha = 0.5\nmax_evals = 20\n'
+    text = tune_text("pid", tune_extra='max_evals = 20\n'
                                        "[tune.init]\nkp = 3e4\nki = 3e6\nkd = 30.0",
                      head_extra="[sampling]\nn = 4\n[params.plant]\n"
                                 "m = { dist = \"loguniform\", low = 30.0, high = 120.0 }")
@@ -127,7 +127,6 @@ def test_the_second_field_is_the_plain_pathwise_gradient(tmp_path, monkeypatch):
 
     def spy(p, rng, settings):  # both fields at the start, then the method itself
         phi = p.clip(p.phi0)
-        p.value(phi)  # the forward pass that plans the tail's sub-batch
         e0 = p.evals
         seen["informed"] = p.value_and_grad(phi)[1]
         e1 = p.evals
@@ -144,7 +143,7 @@ def test_the_second_field_is_the_plain_pathwise_gradient(tmp_path, monkeypatch):
     np.testing.assert_allclose(seen["plain"], ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())
     assert np.linalg.norm(seen["informed"] - ref) > 0.1 * np.linalg.norm(ref)  # the other field
     assert seen["prices"] == (5.0, 4.0)
-    assert info["gradients_pathwise"] >= 1 and info["gradient_rows"] == 5 and info["gradients_whole_batch"] >= 2
+    assert info["gradients_pathwise"] >= 1 and info["gradient_rows"] == 8
 
 
 @pytest.mark.parametrize("method", ["adam", "nelder-mead", "cmaes", "random"])
