@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test table sweep sweep-nominal tune robust-gains worst identify sample-log bench bench-tune bench-worst bench-identify report clean
+.PHONY: install test table sweep sweep-nominal tune robust-gains worst identify sample-log bench bench-tune bench-tune-seeds bench-worst bench-identify report clean
 
 # The venv is rebuilt when pyproject.toml changes (the stamp is older than it).
 $(STAMP): pyproject.toml
@@ -102,6 +102,11 @@ bench: $(STAMP)
 
 bench-tune: $(STAMP)
 	$(BIN)/python benchmarks/tune_compare.py
+
+# The gradient method against Nelder-Mead on four seeds of tune_pid and tune_wfc (about 20
+# minutes): one seed's verdict flips between runs of a wall-time budget, the mean's does not.
+bench-tune-seeds: $(STAMP)
+	$(BIN)/python benchmarks/tune_seeds.py sweeps/tune_pid.toml sweeps/tune_wfc.toml --seeds 4,11,12,13 --methods gradient,nelder-mead
 
 # found against sampled worst cases, with each set of sensitivity windows (about 12 minutes)
 bench-worst: $(STAMP) results/monte_carlo/_manifest.json
