@@ -27,6 +27,21 @@ from ehss_jax.experiments.schema import METHODS
 from ehss_jax.experiments.tune import load_tune, run_tune, tune_overrides
 
 SPECS = ["sweeps/tune_pid.toml", "sweeps/tune_bsc.toml", "sweeps/tune_wfc.toml"]
+DERIVATIVE_FREE = ("nelder-mead", "cmaes", "random")
+
+
+def verdict(gradient: float, best_method: str, best: float, where: str = "") -> str:
+    """The target's line: the gradient method's validation loss against the best derivative-free one's."""
+    return (f"\nGradient against the best derivative-free method{where} ({best_method}): {gradient:.4g} against "
+            f"{best:.4g} ({gradient / best:.3f}x): {'meets' if gradient <= best else 'misses'} the target")
+
+
+def emit(lines, out):
+    """Print the report and append it to ``out`` (benchmarks/RESULTS.md)."""
+    text = "\n".join(lines)
+    print(text)
+    with open(out, "a") as f:
+        f.write(text + "\n")
 
 
 def main(argv=None):
@@ -61,7 +76,7 @@ def main(argv=None):
             rows.append(info)
             print(f"{spec.name} {m:12s} validation {info['validation_after']:.4g} training {info['loss_after']:.4g} "
                   f"({info['stopped']}, {info['wall_s']:.1f} s)", flush=True)
-        best_df = min((r for r in rows if r["method"] in ("nelder-mead", "cmaes", "random")),
+        best_df = min((r for r in rows if r["method"] in DERIVATIVE_FREE),
                       key=lambda r: r["validation_after"], default=None)
         lines += [f"\n### {spec.name}: {cfg.controller}, tuned {', '.join(cfg.gains)}; {cfg.loss} loss over "
                   f"{rows[0]['train_runs']} training runs, validated on {rows[0]['validation_runs']} held-out runs "
@@ -81,14 +96,8 @@ def main(argv=None):
         if best_df is not None:
             g = next(r for r in rows if r["method"] == "gradient") if "gradient" in methods else None
             if g is not None:
-                verdict = "meets" if g["validation_after"] <= best_df["validation_after"] else "misses"
-                lines.append(f"\nGradient against the best derivative-free method ({best_df['method']}): "
-                             f"{g['validation_after']:.4g} against {best_df['validation_after']:.4g} "
-                             f"({g['validation_after'] / best_df['validation_after']:.2f}x): {verdict} the target.\n")
-    text = "\n".join(lines)
-    print(text)
-    with open(args.out, "a") as f:
-        f.write(text + "\n")
+                lines.append(verdict(g["validation_after"], best_df["method"], best_df["validation_after"]) + ".\n")
+    emit(lines, args.out)
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ from pathlib import Path
 import jax
 
 from ehss_jax.experiments import accuracy
+from tune_compare import DERIVATIVE_FREE, emit, verdict  # benchmarks/ is the script's path
 from ehss_jax.experiments.tune import load_tune, run_tune, tune_overrides
 
 
@@ -82,18 +83,13 @@ def main(argv=None):
             lines.append(f"| {seed} | " + " | ".join(f"{val[m][i]:.5g}" for m in methods) + " |")
         means = {m: sum(v) / len(v) for m, v in val.items()}
         lines.append("| mean | " + " | ".join(f"{means[m]:.5g}" for m in methods) + " |")
-        others = [m for m in methods if m not in ("gradient", "adam")]
+        others = [m for m in methods if m in DERIVATIVE_FREE]
         if "gradient" in methods and others:
             best = min(others, key=means.get)
-            verdict = "meets" if means["gradient"] <= means[best] else "misses"
             wins = sum(val["gradient"][i] <= min(val[m][i] for m in others) for i in range(len(seeds)))
-            lines.append(f"\nGradient against the best derivative-free method on the mean ({best}): "
-                         f"{means['gradient']:.4g} against {means[best]:.4g} ({means['gradient'] / means[best]:.3f}x): "
-                         f"{verdict} the target; best on {wins} of {len(seeds)} seeds.\n")
-    text = "\n".join(lines)
-    print(text)
-    with open(args.out, "a") as f:
-        f.write(text + "\n")
+            lines.append(verdict(means["gradient"], best, means[best], " on the mean")
+                         + f"; best on {wins} of {len(seeds)} seeds.\n")
+    emit(lines, args.out)
 
 
 if __name__ == "__main__":

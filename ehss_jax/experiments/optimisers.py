@@ -217,7 +217,7 @@ def gradient(p: Problem, rng, settings: dict):
     w0 = max(1, min(n, int(settings["window0_samples"])))
     growth, delta0, delta_max = 5, 0.5, 2.0
     sign_step = float(settings.get("sign_step", 0.1))  # log units per gain; 0: off
-    switch = p.fg_alt is not None and bool(settings.get("switch", True))
+    switch = p.fg_alt is not None  # a second field to turn to
     alt = False  # the field in use: fg, or fg_alt; it stays with whichever last gave a step
     k = len(p.phi0)
     phi = p.clip(p.phi0)
@@ -248,6 +248,11 @@ def gradient(p: Problem, rng, settings: dict):
                 return cand, fc
         return None, None
 
+    def fresh(g):
+        """A quasi-Newton start: the gradient normalised to delta0 log units."""
+        gn = np.linalg.norm(g)
+        return np.eye(k) * (delta0 / gn if gn > 0 else 0.0), gn
+
     while True:
         f_cycle, w = f, w0
         while True:  # one window: BFGS on its gradient field
@@ -256,8 +261,7 @@ def gradient(p: Problem, rng, settings: dict):
             # worth forward passes, and the window grows. The full horizon's is the true one.
             delta_min, slow = (1e-4, 0.0) if full else (0.02, 0.1)
             g = grad_at(phi, None if full else w, alt)
-            gn = np.linalg.norm(g)
-            H = np.eye(k) * (delta0 / gn if gn > 0 else 0.0)
+            H, gn = fresh(g)
             moved_here, failed_here = False, set()
             while gn > 0:
                 cand, fc = search(-H @ g)
@@ -272,8 +276,7 @@ def gradient(p: Problem, rng, settings: dict):
                     failed_here.add(alt)
                     alt = not alt
                     g = grad_at(phi, None if full else w, alt)
-                    gn = np.linalg.norm(g)
-                    H = np.eye(k) * (delta0 / gn if gn > 0 else 0.0)
+                    H, gn = fresh(g)
                     continue
                 if cand is None:
                     break

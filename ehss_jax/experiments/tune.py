@@ -681,10 +681,8 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
         t = time.perf_counter(); fwd_train_c(jnp.asarray(phi0, dtype), train)[0].block_until_ready()
         tf = time.perf_counter() - t
         t = time.perf_counter()
-        if has_tail:  # the price of the program the steps use: m of the n runs
-            jax.block_until_ready(first()(jnp.asarray(phi0, dtype), *sub0, jnp.int32(n_steps)))
-        else:
-            jax.block_until_ready(first()(jnp.asarray(phi0, dtype), train, jnp.int32(n_steps)))
+        # the price of the program the steps use (from the tail: m of the n runs)
+        jax.block_until_ready(first()(jnp.asarray(phi0, dtype), *(sub0 if has_tail else (train,)), jnp.int32(n_steps)))
         grad_cost_measured = (time.perf_counter() - t) / max(tf, 1e-9)
     start_train, start_val = aux_of(phi0, "train"), aux_of(phi0, "val")
     validations = []
