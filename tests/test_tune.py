@@ -109,43 +109,6 @@ def test_tuning_lowers_the_loss_and_is_reproducible(tmp_path):
     assert a["gains_after"] == b["gains_after"]  # same seed, same budget in evaluations: bit for bit
 
 
-def test_the_second_field_is_the_plain_pathwise_gradient(tmp_path, monkeypatch):
-    """Method gradient's two fields as run_tune builds them, at a start where every loop grows
-    (so the stability-informed field differs from the plain one): the second field is the
-    plain pathwise gradient of the same loss (jax.jacfwd of the batch's loss without the
-    linearisation, here) and charged its own price, 1 + 3 tangents against the informed
-    field's 5. (The tail's sub-batch, the CVaR's, goes through the same plumbing; with a CVaR
-    every run has a derivative at this start, where every valve is overdriven.)"""
-    from ehss_jax.experiments import optimisers
-
-    text = tune_text("pid", tune_extra='max_evals = 20\n'
-                                       "[tune.init]\nkp = 3e4\nki = 3e6\nkd = 30.0",
-                     head_extra="[sampling]\nn = 4\n[params.plant]\n"
-                                "m = { dist = \"loguniform\", low = 30.0, high = 120.0 }")
-    spec, cfg = spec_and_cfg(text)
-    seen, real = {}, optimisers.RUNNERS["gradient"]
-
-    def spy(p, rng, settings):  # both fields at the start, then the method itself
-        phi = p.clip(p.phi0)
-        e0 = p.evals
-        seen["informed"] = p.value_and_grad(phi)[1]
-        e1 = p.evals
-        seen["plain"] = p.value_and_grad(phi, alt=True)[1]
-        seen["prices"] = (e1 - e0, p.evals - e1)
-        return real(p, rng, settings)
-
-    monkeypatch.setitem(optimisers.RUNNERS, "gradient", spy)
-    info = run_tune(spec, cfg, tmp_path, log=lambda s: None)
-    batch = make_batch(spec, spec.seed, spec.n_samples)
-    plain = make_loss(spec, cfg, spec.config(), stability=False)
-    phi0 = jnp.log(jnp.array([cfg.init[n] for n in cfg.gains]))
-    ref = np.asarray(jax.jit(jax.jacfwd(lambda p: plain(p, batch)[0]))(phi0))
-    np.testing.assert_allclose(seen["plain"], ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())
-    assert np.linalg.norm(seen["informed"] - ref) > 0.1 * np.linalg.norm(ref)  # the other field
-    assert seen["prices"] == (5.0, 4.0)
-    assert info["gradients_pathwise"] >= 1 and info["gradient_rows"] == 8
-
-
 @pytest.mark.parametrize("method", ["adam", "nelder-mead", "cmaes", "random"])
 def test_every_method_runs_the_same_problem(tmp_path, method):
     """Each method: the same outputs, its budget kept, never worse than the start on training."""
@@ -160,14 +123,20 @@ def test_every_method_runs_the_same_problem(tmp_path, method):
     assert json.loads((tmp_path / method / "summary.json").read_text())["validation_after"] == info["validation_after"]
 
 
-def test_chattering_start_is_brought_back_on_every_plant(tmp_path):
+def test_chattering_start_is_brought_back_on_every_plant(tmp_path, monkeypatch):
     """Gains 20x too high: on every plant of the batch the valve chatters between its limits
     (saturated over 85 % of the time) and the linearised loop grows. Within 150 evaluations,
     method gradient (stability-informed: an unstable run's gradient is its stabilising
     direction) brings every plant's loop back to a stable, unsaturated one with a tenth of the
     RMSE, with no divergence and never a NaN. (Before the stability-informed gradient it cut
-    the RMSE by about 60 % and left the valve saturated 22 to 71 % of the time.)"""
+    the RMSE by about 60 % and left the valve saturated 22 to 71 % of the time.)
+
+    At this start, where every loop grows, the method's two fields as run_tune builds them
+    differ: the second is the plain pathwise gradient of the same loss (jax.jacfwd of the
+    batch's loss without the linearisation) and has its own price, 1 + 3 tangents against
+    the informed field's 5 (read off the problem before the method runs, without charging it)."""
     from ehss_jax import stability
+    from ehss_jax.experiments import optimisers
 
     text = tune_text("pid", tune_extra="max_evals = 150\ncorners = true\nvalidation_n = 4\n[tune.init]\n"
                                        "kp = 3e4\nki = 3e6\nkd = 30.0\n"
@@ -198,7 +167,25 @@ def test_chattering_start_is_brought_back_on_every_plant(tmp_path):
 
     _, r0, s0, g0 = per_run({k: cfg.init[k] for k in cfg.gains})
     assert np.all(s0 > 0.85) and np.all(g0 > 1.0 / spec.duration)  # a known chattering, unstable start
+    seen, real = {}, optimisers.RUNNERS["gradient"]
+
+    def spy(p, rng, settings):  # both fields at the start, uncharged, then the method itself
+        phi = p.clip(p.phi0)
+        seen["fields"] = [np.asarray(fg(phi, None)[1]) for fg in (p.fg, p.fg_alt)]
+        seen["prices"] = (p.grad_cost, p.grad_cost_alt, p.grad_cost_of)
+        return real(p, rng, settings)
+
+    monkeypatch.setitem(optimisers.RUNNERS, "gradient", spy)
     info = run_tune(spec, cfg, tmp_path / "u", log=lambda s: None)
+    informed, plain = seen["fields"]
+    train = make_batch(spec, spec.seed, spec.n_samples, corners=True)
+    loss_plain = make_loss(spec, cfg, spec.config(), stability=False)
+    phi0 = jnp.log(jnp.array([cfg.init[n] for n in cfg.gains]))
+    ref = np.asarray(jax.jit(jax.jacfwd(lambda p: loss_plain(p, train)[0]))(phi0))
+    np.testing.assert_allclose(plain, ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())
+    assert np.linalg.norm(informed - ref) > 0.1 * np.linalg.norm(ref)  # the other field
+    assert seen["prices"] == (5.0, 4.0, None)  # the RMSE loss: every run has a derivative, no tail plan
+    assert info["gradient_rows"] == info["train_runs"]
     hist = pd.read_parquet(tmp_path / "u" / "history.parquet")
     assert np.isfinite(hist["train_loss"]).all() and all(np.isfinite(v) for v in info["gains_after"].values())
     assert np.isfinite(hist.loc[hist["kind"].str.startswith("gradient"), "grad_norm"]).all()
@@ -359,3 +346,4 @@ def test_a_start_file_without_the_controller_is_refused(tmp_path):
     f.write_text(json.dumps({"pid": {"kp": 100.0}}))
     with pytest.raises(SpecError, match="no bsc gains"):
         spec_and_cfg(tune_text("bsc", tune_extra=f'starts = ["{f}"]'))
+
