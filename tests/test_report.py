@@ -78,7 +78,7 @@ def report(tmp_path_factory):
     for kind, body in (("grid", GRID), ("mc", MC)):
         run_sweep(parse_spec(SWEEP.format(kind=kind, body=body)), d / kind, quiet=True, devices=ONE)
     tune_spec = parse_spec(SWEEP.format(kind="tune", body=MC).replace('["pid", "bsc", "wfc"]', '["pid"]')
-                           + '[tune]\ngains = ["kp", "ki"]\nmax_evals = 6\nvalidation_n = 2\n')
+                           + '[tune]\ngains = ["kp", "ki"]\nmax_evals = 6\nvalidation_n = 8\n')  # the training batch's shape: one program
     # derivative-free methods: the report reads any method's files alike (tests/test_tune.py
     # checks that), and a gradient would cost its compile here for nothing the page shows
     cfg_n = tune_config(tune_spec)

@@ -76,7 +76,8 @@ def test_gradient_matches_central_differences(ctrl):
 def test_tuning_lowers_the_loss_and_is_reproducible(tmp_path):
     """A CVaR over 8 runs: each gradient comes from the 5-run sub-batch of its tail and
     overdriven runs (tail_gradient), charged 5/8 of a whole one."""
-    text = tune_text("pid", tune_extra='loss = "cvar"\nalpha = 0.5\nmax_evals = 40\n'
+    # validation_n = n: the held-out batch has the training batch's shape, so its loss is the same program
+    text = tune_text("pid", tune_extra='loss = "cvar"\nalpha = 0.5\nmax_evals = 40\nvalidation_n = 4\n'
                                        '[tune.init]\nkp = 60.0\nki = 20.0\nkd = 0.05',
                      head_extra="[sampling]\nn = 4\n[params.plant]\n"
                                 "m = { dist = \"loguniform\", low = 30.0, high = 120.0 }",
@@ -138,7 +139,9 @@ def test_chattering_start_is_brought_back_on_every_plant(tmp_path, monkeypatch):
     from ehss_jax import stability
     from ehss_jax.experiments import optimisers
 
-    text = tune_text("pid", tune_extra="max_evals = 150\ncorners = true\nvalidation_n = 4\n[tune.init]\n"
+    # the held-out batch has the training batch's shape (its corners too): one loss program for both
+    text = tune_text("pid", tune_extra="max_evals = 150\ncorners = true\nvalidation_n = 4\n"
+                                       "validation_corners = true\n[tune.init]\n"
                                        "kp = 3e4\nki = 3e6\nkd = 30.0\n"
                                        "[tune.bounds]\nkp = [1.0, 1e7]\nki = [1.0, 1e9]\nkd = [1e-3, 1e4]",
                      head_extra="[sampling]\nn = 4\n[params.plant]\n"
