@@ -168,3 +168,35 @@ def test_where_the_first_field_misleads_the_second_takes_over():
     assert 1e-3 < off.best_f <= 1.0
     with pytest.raises(ValueError, match="no second gradient field"):
         off.value_and_grad(np.zeros(2), alt=True)
+
+
+def test_after_a_sign_step_rescues_a_field_the_other_field_is_asked():
+    """The first field reports a steep derivative on gain 0, which sits at its minimum, and a
+    tiny one on gain 1, as the stability-informed field did on tune_pid seed 12
+    (benchmarks/RESULTS.md, session 12). Its quasi-Newton step fails at every length. Its
+    sign step lowers the loss, but only once backtracked to a tenth of its length. When such
+    a crumb counted as the field's step, the method kept the field for 95 of 100 evaluations
+    and ended at 0.48. A field whose quasi-Newton step failed is suspect, so after a sign
+    step the other field (the true gradient here) is asked from a fresh start. The method then
+    reaches the minimum, 0 at x = (0, 1)."""
+    def f(x):
+        return float(50 * x[0] ** 2 + 0.5 * (x[1] - 1) ** 2)
+
+    def fg(x, window):
+        return f(x), np.array([1.0, -0.001])
+
+    def fg_alt(x, window):
+        return f(x), np.array([100 * x[0], x[1] - 1])
+
+    runs = {}
+    for on in (False, True):
+        p = problem(f, fg, 2, fg_alt=fg_alt, grad_cost_alt=4.0, max_evals=100)
+        settings = SETTINGS if on else {**SETTINGS, "switch_after_sign": False}
+        runs[on] = (opt.run("gradient", p, 0, settings), p)
+    why, on = runs[True]
+    assert why == "converged" and on.best_f < 1e-10
+    np.testing.assert_allclose(on.best_phi, [0.0, 1.0], atol=1e-5)
+    first_alt = next(h["evaluations"] for h in on.history if h["kind"] == "gradient_alt")
+    assert first_alt < 30
+    _, off = runs[False]
+    assert off.best_f > 0.4 and off.n_gradient_alt <= 1

@@ -44,7 +44,12 @@ linearised loop (``tune._stabilising``). So:
    is right where a run's instability sets its error (a chattering start); the pathwise
    one where the linearisation flags runs that track well (w/FC's designs near the
    optimum: of ten points on tune_wfc the pathwise direction descended further at six,
-   benchmarks/RESULTS.md, session 11);
+   benchmarks/RESULTS.md, session 11). A field whose quasi-Newton step failed is suspect
+   even where its sign step then lowers the loss, so after a sign step the other field is
+   asked too, from a fresh start. (On tune_pid seed 12, sign steps backtracked to a
+   hundredth of their length each gained 0.02 %, and as long as they counted as the
+   informed field's steps the plain field was never tried; the method stopped 7 % above
+   Nelder-Mead in training. benchmarks/RESULTS.md, session 12);
 4. continuation: when no step helps (a step under 0.02 log units) or a step gains less
    than 10 %, the window grows 5x, up to the whole horizon, where the gradient is the true
    one (and steps down to 1e-4 are tried). A cycle that ends without improving stops the
@@ -265,11 +270,13 @@ def gradient(p: Problem, rng, settings: dict):
             moved_here, failed_here = False, set()
             while gn > 0:
                 cand, fc = search(-H @ g)
+                rescued = False
                 if cand is None and sign_step > 0:
                     # per-gain scaling: in a valley whose floor runs along gains with tiny
                     # derivatives (w/FC's adaptation gains), the quasi-Newton step moves
                     # only the steep ones; the gradient's sign moves every gain alike
                     cand, fc = search(-sign_step * np.sign(g))
+                    rescued = cand is not None
                 if cand is None and switch and (not alt) not in failed_here:
                     # neither step of this field lowers the loss here: the other field, from
                     # a fresh quasi-Newton start (neither is right everywhere: the module docstring)
@@ -285,6 +292,12 @@ def gradient(p: Problem, rng, settings: dict):
                 phi, f, moved_here, s_ = cand, fc, True, cand - phi
                 if gain < slow:
                     break  # the window's field has little more to give
+                if rescued and switch and settings.get("switch_after_sign", True):
+                    # this field's quasi-Newton step failed here: ask the other one (item 3)
+                    alt = not alt
+                    g = grad_at(phi, None if full else w, alt)
+                    H, gn = fresh(g)
+                    continue
                 g_new = grad_at(phi, None if full else w, alt)
                 y = g_new - g
                 g = g_new

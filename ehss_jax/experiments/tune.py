@@ -29,7 +29,8 @@ method and its budget. The procedure:
    With ``pathwise_fallback`` (the default) the plain pathwise gradient is the method's
    second field: the frozen linearisation is only a proxy (on w/FC a third of the runs at
    good designs grow by it with RMSEs of 0.03 mm), so where the informed field's steps fail
-   the plain one is tried, and kept while it gives steps (benchmarks/RESULTS.md, session 11).
+   (or only its sign step helps) the plain one is tried, and kept while it gives steps
+   (benchmarks/RESULTS.md, sessions 11 and 12).
 5. Candidate starts (``starts``: gains files or shipped sets): each is evaluated once on
    the training batch, charged to the budget, and the method begins from the best of
    them and ``init``. A BSC design is also a w/FC start, through the nesting (w/FC with
