@@ -349,4 +349,3 @@ def test_a_start_file_without_the_controller_is_refused(tmp_path):
     f.write_text(json.dumps({"pid": {"kp": 100.0}}))
     with pytest.raises(SpecError, match="no bsc gains"):
         spec_and_cfg(tune_text("bsc", tune_extra=f'starts = ["{f}"]'))
-

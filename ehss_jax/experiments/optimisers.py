@@ -223,6 +223,8 @@ def gradient(p: Problem, rng, settings: dict):
     growth, delta0, delta_max = 5, 0.5, 2.0
     sign_step = float(settings.get("sign_step", 0.1))  # log units per gain; 0: off
     switch = p.fg_alt is not None  # a second field to turn to
+    # after a sign step rescues a field, ask the other one too (module docstring, item 3); off: tests' counterfactual
+    switch_after_sign = switch and bool(settings.get("switch_after_sign", True))
     alt = False  # the field in use: fg, or fg_alt; it stays with whichever last gave a step
     k = len(p.phi0)
     phi = p.clip(p.phi0)
@@ -258,6 +260,11 @@ def gradient(p: Problem, rng, settings: dict):
         gn = np.linalg.norm(g)
         return np.eye(k) * (delta0 / gn if gn > 0 else 0.0), gn
 
+    def other_field(phi, w, full):
+        """(g, H, |g|) of the field not in use, at phi, from a fresh quasi-Newton start."""
+        g = grad_at(phi, None if full else w, not alt)
+        return (g, *fresh(g))
+
     while True:
         f_cycle, w = f, w0
         while True:  # one window: BFGS on its gradient field
@@ -281,9 +288,7 @@ def gradient(p: Problem, rng, settings: dict):
                     # neither step of this field lowers the loss here: the other field, from
                     # a fresh quasi-Newton start (neither is right everywhere: the module docstring)
                     failed_here.add(alt)
-                    alt = not alt
-                    g = grad_at(phi, None if full else w, alt)
-                    H, gn = fresh(g)
+                    alt, (g, H, gn) = not alt, other_field(phi, w, full)
                     continue
                 if cand is None:
                     break
@@ -292,11 +297,9 @@ def gradient(p: Problem, rng, settings: dict):
                 phi, f, moved_here, s_ = cand, fc, True, cand - phi
                 if gain < slow:
                     break  # the window's field has little more to give
-                if rescued and switch and settings.get("switch_after_sign", True):
+                if rescued and switch_after_sign:
                     # this field's quasi-Newton step failed here: ask the other one (item 3)
-                    alt = not alt
-                    g = grad_at(phi, None if full else w, alt)
-                    H, gn = fresh(g)
+                    alt, (g, H, gn) = not alt, other_field(phi, w, full)
                     continue
                 g_new = grad_at(phi, None if full else w, alt)
                 y = g_new - g
