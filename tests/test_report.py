@@ -42,12 +42,14 @@ name = "m_sigma0_Fc"
 sigma0 = { logspace = [1e4, 1e8, 3] }
 Fc = { linspace = [10.0, 300.0, 4] }
 """
+# the Monte Carlo varies the grid's own parameters, so both sweeps run the same block programs
 MC = """
 [sampling]
 n = 8
-[params.plant]
-m = { dist = "loguniform", low = 20.0, high = 300.0 }
-beta = { dist = "uniform", low = 3e8, high = 1.2e9 }
+[params.friction]
+Fs_ratio = 1.5
+sigma0 = { dist = "loguniform", low = 1e4, high = 1e8 }
+Fc = { dist = "uniform", low = 10.0, high = 300.0 }
 """
 
 

@@ -199,9 +199,8 @@ SLOW_SPEC = SPEC.replace("duration = 0.6", "duration = 1.5").replace("n = 6", "n
 
 def test_sigkill_then_resume_gives_the_uninterrupted_rows(tmp_path):
     spec = write_spec(tmp_path, chunk=8, text=SLOW_SPEC.replace("n = 24", "n = 12"))  # 12 parts: kills at 1 and 3
-    clean = tmp_path / "clean"
-    p = _ehss("sweep", str(spec), "--out", str(clean), "--quiet")
-    assert p.wait(timeout=600) == 0, p.stderr.read()
+    clean = tmp_path / "clean"  # in this process: rows do not depend on the process (test_device_count_...)
+    run_sweep(parse_spec(spec.read_text()), clean, quiet=True)
     killed = tmp_path / "killed"
     for delay_parts in (1, 3):  # kill twice, at different points
         p = _ehss("sweep", str(spec), "--out", str(killed), "--quiet")
