@@ -324,7 +324,8 @@ def test_a_better_candidate_start_is_taken_and_paid_for(tmp_path):
 
 def test_a_bsc_design_is_a_wfc_start_through_the_nesting(tmp_path):
     """w/FC with BSC's k1 and k2, k3 (split over the summed parts) and its integral and adaptation
-    gains at their lower bounds: the start a BSC gains file gives a w/FC tuning."""
+    gains at a tenth of their initial values (switched on a little): the start a BSC gains file
+    gives a w/FC tuning."""
     f = tmp_path / "b.json"
     f.write_text(json.dumps({"bsc": {"k1": 150.0, "k2": 9000.0, "k3": 400.0}}))
     spec, cfg = spec_and_cfg(tune_text("wfc", tune_extra=f'starts = ["{f}"]'))
@@ -333,7 +334,7 @@ def test_a_bsc_design_is_a_wfc_start_through_the_nesting(tmp_path):
     assert g["k1"] == 150.0
     assert g["k2s1"] + float(w.k2s2) == pytest.approx(9000.0) and g["k3s1"] + float(w.k3s2) == pytest.approx(400.0)
     for n in ("kI", "gamma1", "G4"):
-        assert g[n] == cfg.bounds[n][0]
+        assert g[n] == pytest.approx(0.1 * cfg.init[n], rel=1e-12) and g[n] > cfg.bounds[n][0]
 
 
 @pytest.mark.parametrize("starts,message", [('["missing.json"]', "tune.starts\\[0\\].*does not exist"),

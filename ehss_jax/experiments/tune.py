@@ -34,7 +34,8 @@ method and its budget. The procedure:
 5. Candidate starts (``starts``: gains files or shipped sets): each is evaluated once on
    the training batch, charged to the budget, and the method begins from the best of
    them and ``init``. A BSC design is also a w/FC start, through the nesting (w/FC with
-   BSC's k1, k2, k3 and its integral and adaptation gains at their lower bounds).
+   BSC's k1, k2, k3 and its integral and adaptation gains at a tenth of their initial
+   values: switched on a little, not off at their bounds, where no method moved them).
 6. The method (:mod:`.optimisers`) runs on a budgeted problem: wall time after
    compilation (``budget_s``) and/or training-batch evaluations (``max_evals``; a gradient
    counts :func:`nominal_grad_cost` of them). The result is the best training incumbent;
@@ -177,8 +178,15 @@ def tune_config(spec: Spec) -> TuneConfig:
 
 # w/FC nests BSC (MODEL.md): with kI and the adaptation gains at zero and BSC's k1, k2, k3
 # (w/FC splits k2 and k3 into two summed parts), it is BSC plus the nominal friction
-# compensation. So a BSC design is a w/FC start: its gains, the adaptation at its lower bounds.
+# compensation. So a BSC design is a w/FC start: its gains, with w/FC's own parts switched on
+# only a little, at NESTED_OWN_SHARE of their initial values (clipped to the box). Not at their
+# lower bounds: there a gain is all but off, its log-derivative vanishes (1e-7 to 2e-3 on
+# robust_wfc, against 1e-2 to 0.4 for k1, k2s1, k3s1), and no method moved it. Gradient,
+# Nelder-Mead and CMA-ES all tuned robust_wfc better from a tenth than from the bounds
+# (validation 0.263 / 0.268 / 0.259 against 0.302 / 0.471 / 0.264; benchmarks/RESULTS.md,
+# session 13), at a start loss 0.8 % above the bounds'.
 _NESTED = {"wfc": "bsc"}
+NESTED_OWN_SHARE = 0.1
 
 
 def _start_from(where: str, ref, ctrl: str, base, cfg: TuneConfig) -> dict:
@@ -209,7 +217,7 @@ def _start_from(where: str, ref, ctrl: str, base, cfg: TuneConfig) -> dict:
                 # both parts tuned: split evenly; one tuned: it takes what the fixed one leaves
                 vals[n] = total / 2 if other in cfg.gains else total - float(fixed[other])
             else:
-                vals[n] = cfg.bounds[n][0]  # integral and adaptation: as small as the box allows
+                vals[n] = NESTED_OWN_SHARE * cfg.init[n]  # integral and adaptation: a little on (above)
     else:
         raise SpecError(f"{where}: '{ref}' has no {ctrl} gains"
                         + (f" (nor {_NESTED[ctrl]} gains, which {ctrl} nests)" if ctrl in _NESTED else ""))
