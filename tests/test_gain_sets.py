@@ -1,6 +1,8 @@
 """The shipped gain sets (robust, the default; nominal), selected by name, and merged gains files."""
 
 import json
+import os
+import stat
 
 import pytest
 
@@ -67,6 +69,11 @@ def test_merge_keeps_each_controllers_provenance_and_refuses_a_controller_twice(
     assert data["_meta"]["controllers"] == {"pid": {"procedure": "ehss tune x", "seed": 3, "source": str(a)},
                                             "bsc": {"procedure": "ehss tune y", "seed": 4, "source": str(b)}}
     assert read_gains_file(out) == {"pid": {"kp": 500.0}, "bsc": {"k1": 90.0}}
+    # an ordinary file under the umask (the temporary file's 0600 used to survive the rename)
+    mask = os.umask(0o022)
+    os.umask(mask)
+    assert stat.S_IMODE(out.stat().st_mode) == 0o666 & ~mask
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
     c = tmp_path / "c.json"
     c.write_text(json.dumps({"pid": {"kp": 600.0}}))
     out2 = tmp_path / "m2.json"

@@ -20,12 +20,11 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from importlib import resources
 from pathlib import Path
 
 from ..model.params import GAINS_TYPES, ParamError, Setup, check_value, suggest
+from .store import atomic_write_bytes
 
 GAIN_SETS = {"robust": "robust_gains.json", "nominal": "nominal_gains.json"}
 DEFAULT_SET = "robust"
@@ -106,15 +105,11 @@ def write_gains_file(path, setup: Setup, controllers, meta: dict | None = None) 
 
 
 def _atomic_json(path, data: dict) -> None:
+    # store's writer: it also gives the file the umask's mode (mkstemp's is 0600, which left
+    # gains files unreadable to the group) and removes the temporary file on failure.
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=2)
-        f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic_write_bytes(path, (json.dumps(data, indent=2) + "\n").encode())
 
 
 def paper(default_gains: bool = True) -> Setup:
