@@ -126,7 +126,7 @@ def test_every_method_runs_the_same_problem(tmp_path, method):
 
 def test_chattering_start_is_brought_back_on_every_plant(tmp_path, monkeypatch):
     """Gains 20x too high: on every plant of the batch the valve chatters between its limits
-    (saturated over 85 % of the time) and the linearised loop grows. Within 150 evaluations,
+    (saturated over 85 % of the time) and the linearised loop grows. Within 80 evaluations,
     method gradient (stability-informed: an unstable run's gradient is its stabilising
     direction) brings every plant's loop back to a stable, unsaturated one with a tenth of the
     RMSE, with no divergence and never a NaN. (Before the stability-informed gradient it cut
@@ -140,7 +140,7 @@ def test_chattering_start_is_brought_back_on_every_plant(tmp_path, monkeypatch):
     from ehss_jax.experiments import optimisers
 
     # the held-out batch has the training batch's shape (its corners too): one loss program for both
-    text = tune_text("pid", tune_extra="max_evals = 150\ncorners = true\nvalidation_n = 4\n"
+    text = tune_text("pid", tune_extra="max_evals = 80\ncorners = true\nvalidation_n = 4\n"
                                        "validation_corners = true\n[tune.init]\n"
                                        "kp = 3e4\nki = 3e6\nkd = 30.0\n"
                                        "[tune.bounds]\nkp = [1.0, 1e7]\nki = [1.0, 1e9]\nkd = [1e-3, 1e4]",
