@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test table sweep sweep-nominal tune robust-gains worst identify sample-log bench bench-tune bench-tune-seeds bench-worst bench-identify report clean
+.PHONY: install test test-slow test-all table sweep sweep-nominal tune robust-gains worst identify sample-log bench bench-tune bench-tune-seeds bench-worst bench-identify report clean
 
 # The venv is rebuilt when pyproject.toml changes (the stamp is older than it).
 $(STAMP): pyproject.toml
@@ -17,7 +17,16 @@ install: $(STAMP)
 
 # Two workers (pytest-xdist), one test file each at a time: most of the suite's time is XLA
 # compiling, which is single-threaded, so the two cores compile side by side.
+# The checks marked slow (the longest end-to-end ones: killed and distributed sweeps, a whole
+# tuning run, second-order programs) are left to `make test-slow`, so that `make test` stays
+# under 6 minutes here; .ci/run runs both, and `make test-all` runs both in one session.
 test: $(STAMP)
+	$(BIN)/python -m pytest -q -n auto --dist loadfile -m "not slow"
+
+test-slow: $(STAMP)
+	$(BIN)/python -m pytest -q -n auto --dist loadfile -m slow
+
+test-all: $(STAMP)
 	$(BIN)/python -m pytest -q -n auto --dist loadfile
 
 # The default sweep: sweeps/monte_carlo.toml into results/monte_carlo/ (resumes if interrupted).

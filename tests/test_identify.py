@@ -57,6 +57,7 @@ def calibration_fits():
     return [(tv, idm.identify(_log(truth, 500 + i), paper())) for i, (truth, tv) in enumerate(_truths(3, 7))]
 
 
+@pytest.mark.slow  # its fixture fits three logs from drawn truths: about 40 s
 def test_identified_values_lie_within_their_standard_errors(calibration_fits):
     """Issue 14's criteria on a small set: >= 95 % within 3 SE (here: at most one miss), median
     |error| / SE in [0.3, 3]; and most values are identified, so the check is not vacuous."""
@@ -72,6 +73,7 @@ def test_identified_values_lie_within_their_standard_errors(calibration_fits):
     assert 0.3 <= np.median(z) <= 3.0, f"median |z| = {np.median(z):.3g}"
 
 
+@pytest.mark.slow  # shares the three fits
 def test_fit_explains_the_log_to_its_noise(calibration_fits):
     """Where the fit says it is adequate, the residual is the sensor's: quantisation (1 um / sqrt 12)
     plus the drawn noise, not a misfit; where not, nothing is reported as identified."""

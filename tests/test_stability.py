@@ -153,6 +153,7 @@ max_evals = 10
     return spec, cfg, batch, phi, J_plain, plain, loss_p, J_inf, informed, loss_s
 
 
+@pytest.mark.slow  # its fixture's jacfwd pair and the reverse-mode growth derivative: about 80 s
 def test_stability_informed_gradient(informed):
     """The loss value is the plain one; a stable run keeps its pathwise derivative, an
     unstable one is credited with its own size along its stabilising direction (the
@@ -207,6 +208,7 @@ def test_stability_informed_gradient(informed):
     np.testing.assert_allclose(d_rev, d_fwd, rtol=1e-7, atol=1e-12)
 
 
+@pytest.mark.slow  # shares the informed fixture (about 30 s more)
 def test_the_cvar_gradient_from_its_tail_runs_is_the_whole_batch_gradient(informed):
     """A CVaR's gradient taken from a sub-batch holding only the runs with a derivative
     (tail_gradient: the tail and the overdriven ones, the rest padding) equals the whole

@@ -197,6 +197,7 @@ def _ehss(*args, env=None, **kw):
 SLOW_SPEC = SPEC.replace("duration = 0.6", "duration = 1.5").replace("n = 6", "n = 24")
 
 
+@pytest.mark.slow  # three ehss processes, two of them killed: about 40 s
 def test_sigkill_then_resume_gives_the_uninterrupted_rows(tmp_path):
     spec = write_spec(tmp_path, chunk=8, text=SLOW_SPEC.replace("n = 24", "n = 12"))  # 12 parts: kills at 1 and 3
     clean = tmp_path / "clean"  # in this process: rows do not depend on the process (test_device_count_...)
@@ -261,6 +262,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow  # two ehss processes under jax.distributed: about 25 s
 def test_two_processes_with_jax_distributed_equal_one(tmp_path, reference):
     _, ref = reference
     spec = write_spec(tmp_path, chunk=8)

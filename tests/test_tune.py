@@ -46,7 +46,8 @@ def spec_and_cfg(text):
     return spec, tune_config(spec)
 
 
-@pytest.mark.parametrize("ctrl", ["pid", "bsc", "wfc"])
+# w/FC (ten gains, and the reverse-mode pass) takes about 30 s: with the slow checks
+@pytest.mark.parametrize("ctrl", ["pid", "bsc", pytest.param("wfc", marks=pytest.mark.slow)])
 def test_gradient_matches_central_differences(ctrl):
     """Forward-mode gradient of the batch loss against central differences in log-gain space
     (clean sensors and float64, so the loss is smooth at the scale of the difference step);
@@ -124,6 +125,7 @@ def test_every_method_runs_the_same_problem(tmp_path, method):
     assert json.loads((tmp_path / method / "summary.json").read_text())["validation_after"] == info["validation_after"]
 
 
+@pytest.mark.slow  # an 80-evaluation tuning run: about 60 s
 def test_chattering_start_is_brought_back_on_every_plant(tmp_path, monkeypatch):
     """Gains 20x too high: on every plant of the batch the valve chatters between its limits
     (saturated over 85 % of the time) and the linearised loop grows. Within 80 evaluations,
@@ -199,6 +201,7 @@ def test_chattering_start_is_brought_back_on_every_plant(tmp_path, monkeypatch):
     assert info["validation_after"] < 0.05 * info["validation_before"]
 
 
+@pytest.mark.slow  # four gradient programs over a 2 s bench batch: about 25 s
 def test_windowed_sensitivities():
     """A sensitivity window leaves the loss unchanged; a window as long as the horizon is the
     full gradient; from an oscillating start the windowed gradient is finite, orders smaller than

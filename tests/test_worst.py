@@ -115,6 +115,7 @@ def test_runs_are_reproducible(one, tmp_path):
     pd.testing.assert_frame_equal(found, again)
 
 
+@pytest.mark.slow  # a sweep, then climbs from its rows: about 30 s
 def test_dataset_starts_reproduce_its_rows_and_the_report_line(tmp_path):
     spec = parse_spec(THREE)
     run_sweep(spec, tmp_path / "ds", quiet=True)
