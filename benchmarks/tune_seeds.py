@@ -8,7 +8,11 @@ as ``ehss tune`` does, and the verdict is on the mean validation loss. The table
 appended to benchmarks/RESULTS.md; histories go to results/tune_seeds/<spec>/<seed>/<method>/.
 
 Usage: python benchmarks/tune_seeds.py SPEC.toml [...] [--seeds 4,11,12,13] [--methods gradient,nelder-mead]
-       [--budget-s S] [--out FILE]
+       [--budget-s S] [--max-evals N] [--out FILE]
+
+With ``--budget-s`` alone the spec's ``max_evals`` still applies, so a method that is quick per
+evaluation may stop before the wall time is spent; ``--max-evals`` set high lets every method
+use the whole wall time (the equal-wall-time comparison of issue 12).
 """
 
 from __future__ import annotations
@@ -48,6 +52,7 @@ def main(argv=None):
     ap.add_argument("--seeds", default="4,11,12,13")
     ap.add_argument("--methods", default="gradient,nelder-mead")
     ap.add_argument("--budget-s", type=float, default=None, help="wall-time budget per run (default: the spec's)")
+    ap.add_argument("--max-evals", type=float, default=None, help="evaluation budget per run (default: the spec's)")
     ap.add_argument("--out", default="benchmarks/RESULTS.md")
     args = ap.parse_args(argv)
     import ehss_jax
@@ -59,11 +64,14 @@ def main(argv=None):
     lines = [f"\n## Tuning methods over seeds ({datetime.date.today().isoformat()})\n",
              f"`python benchmarks/tune_seeds.py {' '.join(args.specs)} --seeds {args.seeds} --methods {args.methods}"
              + (f" --budget-s {args.budget_s:g}" if args.budget_s else "")
+             + (f" --max-evals {args.max_evals:g}" if args.max_evals else "")
              + f"`; JAX {jax.__version__} on {jax.devices()[0].platform}. Validation loss of each method's final "
              "gains; the verdict is on the mean over the seeds.\n"]
     for path in args.specs:
         base, cfg = load_tune(path)
-        cfg = tune_overrides(cfg, budget_s=args.budget_s)
+        cfg = tune_overrides(cfg, budget_s=args.budget_s, max_evals=args.max_evals)
+        # runs under another budget keep their own folders (the spec's own budget: the plain name)
+        tag = base.name + (f"-{cfg.budget_s:g}s" if args.budget_s else "") + (f"-{cfg.max_evals:g}e" if args.max_evals else "")
         val = {m: [] for m in methods}
         for seed in seeds:
             spec, _ = with_seed(path, seed)
@@ -71,10 +79,11 @@ def main(argv=None):
                 spec = accuracy.resolved(spec, accuracy.choose_substeps(spec, log=None)["substeps"])
             for m in methods:
                 info = run_tune(spec, tune_overrides(cfg, method=m),
-                                Path("results/tune_seeds") / base.name / str(seed) / m, log=lambda s: None, quiet=True)
+                                Path("results/tune_seeds") / tag / str(seed) / m, log=lambda s: None, quiet=True)
                 val[m].append(info["validation_after"])
                 print(f"{base.name} seed {seed} {m:12s} validation {info['validation_after']:.4g} "
-                      f"training {info['loss_after']:.4g} ({info['stopped']}, {info['evaluations']:.0f} evaluations)",
+                      f"training {info['loss_after']:.4g} ({info['stopped']}, {info['evaluations']:.0f} evaluations, "
+                      f"{info['wall_s']:.1f} s)",
                       flush=True)
         budget = f"{cfg.budget_s:g} s" if cfg.budget_s else f"{cfg.max_evals:g} evaluations"
         lines += [f"\n### {base.name} ({cfg.controller}, {budget} per run)\n",
