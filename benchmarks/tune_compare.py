@@ -86,10 +86,11 @@ def main(argv=None):
                   + f" each. Start: training {rows[0]['loss_before']:.4g}, validation "
                   f"{rows[0]['validation_before']:.4g}.\n",
                   "| method | validation loss | training loss | evaluations | closed loops | gradients | "
-                  "gradient price (forward passes, measured) | stopped | wall s | compile s |",
+                  "gradient price (forward passes, measured / charged) | stopped | wall s | compile s |",
                   "|---|---|---|---|---|---|---|---|---|---|"]
         for r in rows:
-            price = f"{r['grad_cost_measured']:.1f}" if r.get("grad_cost_measured") else "-"
+            price = (f"{r['grad_cost_measured']:.1f} / {r['grad_cost_charged']:.2f}" if r.get("grad_cost_measured")
+                     else "-")
             lines.append(f"| {r['method']} | {r['validation_after']:.4g} | {r['loss_after']:.4g} | "
                          f"{r['evaluations']:g} | {r['closed_loops_spent']:.0f} | {r['gradients']} | {price} | "
                          f"{r['stopped']} | {r['wall_s']:.1f} | {r['compile_s']:.1f} |")

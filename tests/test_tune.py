@@ -98,6 +98,8 @@ def test_tuning_lowers_the_loss_and_is_reproducible(tmp_path):
     for kind, e in zip(hist["kind"].to_numpy()[1:], spent):
         assert any(e == pytest.approx(q) for q in price[kind]), (kind, e)
     assert a["evaluations"] == pytest.approx(spent.sum())
+    # the summary names the charge of the program whose time it measured: the tail's, 5/8 of c
+    assert a["grad_cost_charged"] == pytest.approx(5 / 8 * c) and a["grad_cost_measured"] > 0
     assert (hist["kind"] == "gradient_alt").sum() == a["gradients_pathwise"]
     assert a["loss_after"] < 0.5 * a["loss_before"]
     assert a["validation_after"] < 0.5 * a["validation_before"]

@@ -765,7 +765,12 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
         "gradient_rows": m_rows if has_tail else (n_train if gradient_based else None),
         **(tail_stats if has_tail else {}),
         **({"gradients_pathwise": problem.n_gradient_alt} if True in progs else {}),
-        "grad_cost_measured": grad_cost_measured, "closed_loops_spent": spent_loops,
+        # what the budget charges for the program grad_cost_measured times: set them side by side
+        # (w/FC's reverse-mode tail gradient on robust_wfc costs about 2.4 times its charge)
+        "grad_cost_measured": grad_cost_measured,
+        "grad_cost_charged": (nominal_grad_cost(cfg) * (m_rows / n_train if has_tail else 1.0)
+                              if gradient_based else None),
+        "closed_loops_spent": spent_loops,
         "variations_spent": int(round(spent_loops)),
         "wall_s": wall, "compile_s": compile_s, "peak_bytes_step": mem["step_bytes"],
         "peak_bytes_forward": mem["forward_bytes"], "gains_before": {n: cfg.init[n] for n in cfg.gains},
@@ -777,6 +782,9 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
     }
     log(f"  {cfg.method} stopped ({stopped}) after {wall:.1f} s: training {summary['loss_after']:.4g}, "
         f"validation {end_val:.4g}")
+    if grad_cost_measured is not None:
+        log(f"  a gradient cost {grad_cost_measured:.2f} forward passes of the training batch in time; "
+            f"the evaluation budget charges {summary['grad_cost_charged']:.2f}")
     out_dir.mkdir(parents=True, exist_ok=True)
     from ..model.params import Setup
     from .table import write_parquet
