@@ -156,7 +156,7 @@ def simulate(controller: str, gains, params: Params, scenario: Scenario, key, co
         e = ref[0] - x[0]
         # the estimates in force this sample: those the controller just used
         bound = None if ctrl.at_bound is None else ctrl.at_bound(cs, gains, model)
-        acc = met.update(acc, e, u, p.umax, (t >= scenario.settle) & ~diverged, bound)
+        acc = met.update(acc, e, u, p.umax, (t >= scenario.settle) & ~diverged, bound, du=u - aux[_U_PREV])
 
         # Kept rolled: unrolling the substeps compiled 6x slower (30 s vs 5 s for a
         # gradient) for no measurable run-time gain on the CPU. One substep runs on a trip

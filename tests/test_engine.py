@@ -135,7 +135,35 @@ def test_metrics_match_recorded_trajectory():
     u = col["u"][sel]
     np.testing.assert_allclose(m["u_rms"], np.sqrt(np.mean(u**2)), rtol=1e-10)
     np.testing.assert_allclose(m["u_peak"], np.max(np.abs(u)), rtol=1e-10)
+    # the command's change since the previous sample (the one before the window included; 0 before t = 0)
+    du = np.diff(np.concatenate([[0.0], col["u"]]))[sel]
+    np.testing.assert_allclose(m["du_rms"], np.sqrt(np.mean(du**2)), rtol=1e-10)
+    assert m["du_rms"] > 0
     assert len(tr) == SHORT.n_steps
+
+
+def test_du_rms_exposes_a_chattering_loop_that_rmse_hides():
+    """BSC at 4x the paper's k1 on the nominal plant (clean sensors, float64) limit-cycles inside
+    the valve's range: no saturation and an RMSE within 3x the paper design's, while the command's
+    sample-to-sample change is orders of magnitude larger (at 3x it is not yet a cycle, at 6x the
+    valve saturates). The cycle is checked on the recorded command itself (its high-frequency
+    part, u minus a 25 ms moving mean), independently of du_rms."""
+    params = SETUP.params._replace(sensors=SENSOR_PRESETS["clean"])
+    cfg = SHORT._replace(record_every=1)
+    out = {}
+    for name, g in (("paper", SETUP.bsc), ("fast", SETUP.bsc._replace(k1=4.0 * SETUP.bsc.k1))):
+        res = E.simulate_jit("bsc", g, params, SCEN, KEY, cfg)
+        tr = np.asarray(res.trajectory)
+        col = {f: tr[:, i] for i, f in enumerate(TRAJ_FIELDS)}
+        sel = col["t"] >= float(SCEN.settle) - 1e-12
+        u = col["u"]
+        hf = (u - np.convolve(u, np.ones(25) / 25, mode="same"))[sel][20:-20]
+        out[name] = (metrics_dict(res.metrics), float(np.sqrt(np.mean(hf ** 2))))
+    (mp, hp), (mf, hfast) = out["paper"], out["fast"]
+    assert not mf["diverged"] and mf["sat_frac"] == 0.0 and mf["u_peak"] < float(SETUP.params.plant.umax)
+    assert hfast > 100 * hp and hfast > 1.0  # volts of swing at the sample rate: the fast loop chatters
+    assert mf["du_rms"] > 100 * mp["du_rms"]
+    assert mf["rmse_mm"] < 3 * mp["rmse_mm"]
 
 
 def test_welford_stable_in_float32():

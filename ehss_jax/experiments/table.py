@@ -21,7 +21,7 @@ from ..model.scenarios import DESCRIPTIONS, PAPER_COLUMNS, PAPER_TABLE2, SCENARI
 from .schema import PARAM_GROUPS
 from .spec import Spec
 
-METRIC_COLUMNS = ("ptp_mm", "mse_mm2", "rmse_mm", "me_mm", "sigma_mm", "mean_mm", "u_rms", "u_peak", "sat_frac",
+METRIC_COLUMNS = ("ptp_mm", "mse_mm2", "rmse_mm", "me_mm", "sigma_mm", "mean_mm", "u_rms", "u_peak", "sat_frac", "du_rms",
                   "diverged")
 # The shape of the table's sweep, as in sweeps/paper_table2.toml: 5 rows per controller in one
 # chunk of 8 (padded), two blocks of 4; trajectories every 5 samples for the report.

@@ -11,10 +11,10 @@ from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 
-# Accumulator layout: the last four count the samples each adaptive estimate theta^_i spends at a
-# projection bound (w/FC only).
-N, SUM_E2, MEAN, M2, MAX_ABS, MIN_E, MAX_E, SUM_U2, MAX_U, N_SAT, B1, B2, B3, B4 = range(14)
-SIZE = 14
+# Accumulator layout: B1..B4 count the samples each adaptive estimate theta^_i spends at a
+# projection bound (w/FC only); SUM_DU2 sums the squared sample-to-sample change of the command.
+N, SUM_E2, MEAN, M2, MAX_ABS, MIN_E, MAX_E, SUM_U2, MAX_U, N_SAT, B1, B2, B3, B4, SUM_DU2 = range(15)
+SIZE = 15
 
 
 class Metrics(NamedTuple):
@@ -30,6 +30,10 @@ class Metrics(NamedTuple):
         u_rms: RMS of the valve command [V].
         u_peak: peak |valve command| [V].
         sat_frac: fraction of samples with the command beyond saturation [-].
+        du_rms: RMS of the command's change from one control sample to the next [V]. Not a
+            paper metric: it exposes valve chatter. A loop that limit-cycles at 100 Hz inside
+            the valve's range keeps a small RMSE (the cylinder filters it) and no saturation,
+            yet its command swings by volts every sample (benchmarks/RESULTS.md, session 15).
         diverged: True when the state became non-finite or left the stroke.
         t_diverge: time of divergence [s] (NaN if none).
         th1_bound_frac .. th4_bound_frac: share of the metric window's samples in which the
@@ -49,6 +53,7 @@ class Metrics(NamedTuple):
     u_rms: Any
     u_peak: Any
     sat_frac: Any
+    du_rms: Any
     diverged: Any
     t_diverge: Any
     th1_bound_frac: Any
@@ -63,10 +68,11 @@ def init(dtype):
     return acc.at[MIN_E].set(jnp.inf).at[MAX_E].set(-jnp.inf)
 
 
-def update(acc, e, u, umax, w, at_bound=None):
+def update(acc, e, u, umax, w, at_bound=None, du=None):
     """Add sample (e [m], u [V]) with weight w (1: counted, 0: ignored).
 
     ``at_bound``: (4,) booleans, estimate i at a projection bound this sample (None: no estimates).
+    ``du``: the command's change since the previous control sample [V] (None: 0).
     """
     wf = w.astype(acc.dtype)
     n = acc[N] + wf
@@ -85,6 +91,7 @@ def update(acc, e, u, umax, w, at_bound=None):
         jnp.where(w, jnp.maximum(acc[MAX_U], jnp.abs(u)), acc[MAX_U]),
         acc[N_SAT] + wf * (jnp.abs(u) > umax).astype(acc.dtype),
         *(acc[B1 + i] if at_bound is None else acc[B1 + i] + wf * at_bound[i].astype(acc.dtype) for i in range(4)),
+        acc[SUM_DU2] if du is None else acc[SUM_DU2] + wf * du * du,
     ])
 
 
@@ -111,6 +118,7 @@ def finalize(acc, diverged, t_diverge, estimates: bool = False) -> Metrics:
         u_rms=g(jnp.sqrt(acc[SUM_U2] / n)),
         u_peak=g(acc[MAX_U]),
         sat_frac=g(acc[N_SAT] / n),
+        du_rms=g(jnp.sqrt(acc[SUM_DU2] / n)),
         diverged=diverged,
         t_diverge=jnp.where(diverged, t_diverge, nan),
         **{f"th{i + 1}_bound_frac": g(acc[B1 + i] / n) if estimates else jnp.full_like(acc[N], nan)
