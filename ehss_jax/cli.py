@@ -414,10 +414,10 @@ def cmd_sweep(args) -> int:
         summary = summarize(out_dir, spec.rmse_spec_mm)
         cond = "ill_conditioned" in summary[0]
         print(f"  {'controller':<10}{'runs':>8}{'median RMSE':>14}{'p95 RMSE':>12}{'under spec':>12}{'diverged':>10}"
-              + (f"{'ill-conditioned':>17}" if cond else ""))
+              f"{'p95 du_rms':>13}" + (f"{'ill-conditioned':>17}" if cond else ""))
         for r in summary:
             print(f"  {r['controller']:<10}{r['runs']:>8}{r['median_rmse_mm']:>11.4g} mm{r['p95_rmse_mm']:>9.4g} mm"
-                  f"{100 * r['share_under_spec']:>11.1f}%{r['diverged']:>10}"
+                  f"{100 * r['share_under_spec']:>11.1f}%{r['diverged']:>10}{r['p95_du_rms']:>11.3g} V"
                   + (f"{r['ill_conditioned']:>17}" if cond else ""))
     else:
         print("this process's chunks are done; the dataset is complete when every process has finished")

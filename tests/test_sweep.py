@@ -100,6 +100,20 @@ def test_rows_schema_and_readers(reference):
     assert duckdb.sql(f"select count(*) from read_parquet('{out}/*.parquet')").fetchone()[0] == N_ROWS
 
 
+def test_summary_reports_the_chatter_percentile(reference):
+    """The summary's p95 du_rms per controller, against the rows read back by pyarrow alone
+    (diverged rows left out, as for the RMSE)."""
+    from ehss_jax.experiments.sweep import summarize
+
+    out, _ = reference
+    tab = ds.dataset(out, format="parquet").to_table(columns=["controller", "du_rms", "diverged"]).to_pydict()
+    for r in summarize(out, 0.05):
+        v = np.array([d for c, d, dv in zip(tab["controller"], tab["du_rms"], tab["diverged"])
+                      if c == r["controller"] and not dv], dtype=float)
+        assert len(v) and np.all(v > 0)
+        assert r["p95_du_rms"] == pytest.approx(np.quantile(v, 0.95), rel=1e-12)
+
+
 def test_metadata(reference):
     out, _ = reference
     meta = json.loads(pq.read_schema(out / "part-000000.parquet").metadata[b"ehss"])

@@ -29,7 +29,7 @@ from .variations import plant_samples, rows, setup_from_columns
 from .sampling import DESIGNS, DIST_ARGS, DISTRIBUTIONS, Distribution, grid_values
 from ..model.scenarios import SCENARIOS
 
-SCHEMA_VERSION = 3  # 2: theta bound metrics, record_every and _trajectories/; 3: substeps "auto", runtime substep count, conditioning
+SCHEMA_VERSION = 4  # 2: theta bound metrics, record_every and _trajectories/; 3: substeps "auto", runtime substep count, conditioning; 4: du_rms
 GRID_KINDS = ("values", "linspace", "logspace")
 
 

@@ -332,14 +332,16 @@ def trajectory_table(cols, traj: np.ndarray, spec: Spec) -> pa.Table:
 
 
 def summarize(out_dir: Path, rmse_spec_mm: float) -> list[dict]:
-    """Per controller: runs, median and 95th percentile RMSE, share under the spec, diverged count
-    (and ill-conditioned count, when the dataset has the conditioning columns)."""
+    """Per controller: runs, median and 95th percentile RMSE, share under the spec, diverged count,
+    95th percentile of du_rms (valve chatter, which the RMSE hides), and the ill-conditioned count
+    when the dataset has the conditioning columns."""
     import pandas as pd
     import pyarrow.dataset as pads
 
     names = set(pads.dataset(out_dir, format="parquet").schema.names)
     cond = "ill_conditioned" in names
-    df = pd.read_parquet(out_dir, columns=["controller", "rmse_mm", "diverged"] + (["ill_conditioned"] if cond else []))
+    df = pd.read_parquet(out_dir, columns=["controller", "rmse_mm", "du_rms", "diverged"]
+                         + (["ill_conditioned"] if cond else []))
     out = []
     for ctrl, g in df.groupby("controller", sort=False):
         ok = g.loc[~g["diverged"], "rmse_mm"]
@@ -349,6 +351,7 @@ def summarize(out_dir: Path, rmse_spec_mm: float) -> list[dict]:
             "p95_rmse_mm": float(ok.quantile(0.95)) if len(ok) else math.nan,
             "share_under_spec": float((ok < rmse_spec_mm).sum() / len(g)),
             "diverged": int(g["diverged"].sum()),
+            "p95_du_rms": float(g.loc[~g["diverged"], "du_rms"].quantile(0.95)) if len(ok) else math.nan,
             **({"ill_conditioned": int(g["ill_conditioned"].sum())} if cond else {}),
         })
     return out
