@@ -136,6 +136,7 @@ def test_regression_start_recovers_the_force_balance():
     assert idm.regression_start(paper(), idm.DEFAULT_PARAMS, d["t"], d["u"], d["y"], None, 1000.0) == paper()
 
 
+@pytest.mark.slow  # a three-parameter fit of its own: about 14 s
 def test_collinear_pair_is_named_not_reported():
     """B and sigma2 only act as their sum B + sigma2: both get a large standard error, neither is
     in the file's set, and the near-singular direction names both. Their sum is still pinned."""
@@ -154,6 +155,7 @@ def test_collinear_pair_is_named_not_reported():
     assert res["box"]["plant.B"] == pytest.approx([300.0, 30000.0])
 
 
+@pytest.mark.slow  # two fits, one of them to 20 iterations: about 22 s
 def test_a_model_that_cannot_explain_the_log_reports_nothing():
     """An unmodelled 300 N, 3 Hz load: the residual is smooth, the fit is flagged inadequate, and no
     parameter is reported as identified (however small its standard error)."""
