@@ -72,6 +72,7 @@ def one(tmp_path_factory):
     return spec, summ[0], pd.read_parquet(out / "found.parquet"), pd.read_parquet(out / "path.parquet"), out
 
 
+@pytest.mark.slow  # uses the module's climb fixture (about 21 s to build)
 def test_climb_reaches_the_worst_of_a_dense_grid(one, tmp_path):
     """The reference: the plain sweep engine on 96 log-spaced values of the one parameter."""
     _, summ, found, _, _ = one
@@ -91,6 +92,7 @@ def test_climb_reaches_the_worst_of_a_dense_grid(one, tmp_path):
     assert b_grid == pytest.approx(2e8) and b_found == pytest.approx(2e8, rel=1e-9)  # the soft end
 
 
+@pytest.mark.slow  # uses the module's climb fixture (about 21 s to build)
 def test_found_plants_and_the_path_stay_in_the_box(one):
     spec, _, found, path, _ = one
     lo, hi = 2e8, 1.4e9
@@ -99,6 +101,7 @@ def test_found_plants_and_the_path_stay_in_the_box(one):
     assert path["u.plant.beta"].between(0.0, 1.0).all()
 
 
+@pytest.mark.slow  # uses the module's climb fixture (about 21 s to build)
 def test_resimulation_equals_the_climbs_final_metric(one):
     _, _, found, path, _ = one
     # confirmed by the plain block program, not the climb's checkpointed gradient program
@@ -108,6 +111,7 @@ def test_resimulation_equals_the_climbs_final_metric(one):
     np.testing.assert_allclose(found.set_index("start")["climb_rmse_mm"], best, rtol=0)
 
 
+@pytest.mark.slow  # uses the module's climb fixture (about 21 s to build)
 def test_runs_are_reproducible(one, tmp_path):
     spec, _, found, _, _ = one
     run_worst(spec, n_starts=8, steps=8, out_dir=tmp_path, quiet=True)
@@ -208,6 +212,7 @@ def test_cli_prints_one_json_line_per_controller(capsys, tmp_path):
     assert (tmp_path / "o" / "summary.json").exists()
 
 
+@pytest.mark.slow  # uses the module's climb fixture (about 21 s to build)
 def test_report_shows_found_against_the_box_and_the_tracking(one, tmp_path):
     import re
 
@@ -225,6 +230,7 @@ def test_report_shows_found_against_the_box_and_the_tracking(one, tmp_path):
     assert all((tmp_path / "rep" / f).stat().st_size > 1000 for f in figs)
 
 
+@pytest.mark.slow  # uses the module's climb fixture (about 21 s to build)
 def test_found_plants_join_a_tuning_batch_on_every_scenario(one, tmp_path):
     from ehss_jax.experiments.tune import make_batch, tune_config
 
