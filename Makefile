@@ -18,8 +18,8 @@ install: $(STAMP)
 # Two workers (pytest-xdist), one test file each at a time: most of the suite's time is XLA
 # compiling, which is single-threaded, so the two cores compile side by side.
 # The checks marked slow (the longest end-to-end ones: killed and distributed sweeps, a whole
-# tuning run, second-order programs) are left to `make test-slow`, so that `make test` stays
-# under 6 minutes here; .ci/run runs both, and `make test-all` runs both in one session.
+# tuning run, second-order programs) are left to `make test-slow`, so that the suite of `make test`
+# stays under 6 minutes here (316 to 348 s in session 15); .ci/run runs both, `make test-all` both in one session.
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -n auto --dist loadfile -m "not slow"
 
