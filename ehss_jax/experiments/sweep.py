@@ -344,14 +344,15 @@ def summarize(out_dir: Path, rmse_spec_mm: float) -> list[dict]:
                          + (["ill_conditioned"] if cond else []))
     out = []
     for ctrl, g in df.groupby("controller", sort=False):
-        ok = g.loc[~g["diverged"], "rmse_mm"]
+        live = g[~g["diverged"]]
+        ok = live["rmse_mm"]
         out.append({
             "controller": ctrl, "runs": len(g),
             "median_rmse_mm": float(ok.median()) if len(ok) else math.nan,
             "p95_rmse_mm": float(ok.quantile(0.95)) if len(ok) else math.nan,
             "share_under_spec": float((ok < rmse_spec_mm).sum() / len(g)),
             "diverged": int(g["diverged"].sum()),
-            "p95_du_rms": float(g.loc[~g["diverged"], "du_rms"].quantile(0.95)) if len(ok) else math.nan,
+            "p95_du_rms": float(live["du_rms"].quantile(0.95)) if len(ok) else math.nan,
             **({"ill_conditioned": int(g["ill_conditioned"].sum())} if cond else {}),
         })
     return out
