@@ -127,6 +127,40 @@ def test_every_method_runs_the_same_problem(tmp_path, method):
     assert json.loads((tmp_path / method / "summary.json").read_text())["validation_after"] == info["validation_after"]
 
 
+def test_chatter_weight_charges_each_run_its_command_chatter():
+    """With ``chatter_weight`` w a run's error is its RMSE plus w times its du_rms, both computed
+    here from the recorded trajectory (not from the engine's accumulators), and the CVaR ranks
+    runs by that sum. BSC at 4x the paper's k1 limit-cycles inside the valve's range (test_engine):
+    there the term adds tenths of a millimetre, at the paper design a few micrometres."""
+    from ehss_jax.simulate import TRAJ_FIELDS, row_key, simulate_jit
+
+    w = 0.1
+    text = tune_text("bsc", tune_extra=f'loss = "cvar"\nalpha = 0.5\nsaturation_weight = 0.0\nchatter_weight = {w}',
+                     duration=1.5)
+    spec, cfg = spec_and_cfg(text)
+    batch = make_batch(spec, spec.seed, spec.n_samples)
+    setup, sids, cids, seed = batch
+    f_loss = jax.jit(make_loss(spec, cfg, spec.config()))
+    rec = spec.config()._replace(record_every=1)
+    paper = setup.gains("bsc")
+    for k1 in (float(paper.k1[0]), 4.0 * float(paper.k1[0])):
+        err, chatter = [], []
+        for i in range(len(sids)):
+            row = jax.tree_util.tree_map(lambda x: x[i] if np.ndim(x) else x, setup)
+            g = row.gains("bsc")._replace(k1=k1)
+            tr = np.asarray(simulate_jit("bsc", g, row.params, row.scenario, row_key(seed, sids[i], cids[i]), rec,
+                                         row.model).trajectory)
+            col = {f: tr[:, j] for j, f in enumerate(TRAJ_FIELDS)}
+            sel = col["t"] >= float(row.scenario.settle) - 1e-12
+            rmse = 1e3 * np.sqrt(np.mean((col["x1d"] - col["y"])[sel] ** 2))
+            du = np.diff(np.concatenate([[0.0], col["u"]]))[sel]
+            chatter.append(w * np.sqrt(np.mean(du ** 2)))
+            err.append(rmse + chatter[-1])
+        phi = jnp.log(jnp.array([k1 if n == "k1" else float(getattr(paper, n)[0]) for n in cfg.gains]))
+        assert float(f_loss(phi, batch)[0]) == pytest.approx(max(err), rel=1e-9)  # the worst half of two runs
+        assert (max(chatter) > 0.2) if k1 > float(paper.k1[0]) else (max(chatter) < 0.01)
+
+
 @pytest.mark.slow  # an 80-evaluation tuning run: about 60 s
 def test_chattering_start_is_brought_back_on_every_plant(tmp_path, monkeypatch):
     """Gains 20x too high: on every plant of the batch the valve chatters between its limits
@@ -269,6 +303,7 @@ def test_tuned_gains_file_round_trips_into_table(tmp_path, capsys):
     ("budget_s = -5.0", "tune.budget_s = -5.0 is out of range"),
     ("sign_step = 3.0", "tune.sign_step = 3.0 is out of range"),
     ("pathwise_fallback = 1", "tune.pathwise_fallback: expected"),
+    ("chatter_weight = -0.1", "tune.chatter_weight = -0.1 is out of range"),
 ])
 def test_bad_tune_spec(extra, message):
     text = tune_text("pid")

@@ -13,9 +13,11 @@ method and its budget. The procedure:
    for this controller train too, on every scenario: one round of min-max design.
 2. Parameters: the tuned gains in log space, ``gain = exp(phi)``, clipped to
    ``[log lo, log hi]`` (positive gains, bounds respected).
-3. Loss over the batch of per-run RMSE r_i [mm] (a diverged run counts as
-   ``diverge_penalty_mm``): ``mse`` mean of r^2, ``rmse`` mean of r, or ``cvar`` the mean
-   of the worst (1 - alpha) share (robust design); plus optional penalties
+3. Loss over the batch of per-run errors r_i [mm]: the RMSE plus ``chatter_weight`` times
+   the run's du_rms [V] (the command's sample-to-sample change, which a limit cycle inside
+   the valve's range drives to volts while the RMSE stays small; 0 by default), a diverged
+   run counting as ``diverge_penalty_mm``: ``mse`` mean of r^2, ``rmse`` mean of r, or
+   ``cvar`` the mean of the worst (1 - alpha) share (robust design); plus optional penalties
    ``effort_weight * mean(u_rms^2)`` and ``saturation_weight * mean(log1p(relu(u_peak/umax - 1))^2)``.
 4. Gradient (methods gradient and adam): forward mode (``jax.jacfwd``, one tangent per
    tuned gain; memory flat in the horizon; a diverged run's tangents are discarded by the
@@ -84,6 +86,7 @@ class TuneConfig:
     effort_weight: float = 0.0
     saturation_weight: float = 1.0
     diverge_penalty_mm: float = 100.0
+    chatter_weight: float = 0.0  # mm of a run's error per V of its du_rms (module docstring, item 3)
     optimizer: str = "adam"
     learning_rate: float = 0.05
     schedule: str = "cosine"
@@ -352,7 +355,8 @@ def _rows_with_derivative(r, over, cfg: TuneConfig):
 def make_runs(spec: Spec, cfg: TuneConfig, config: SimConfig):
     """runs(phi, batch, window=None) -> (per-run terms (3, rows), aux): the loss's per-run pieces.
 
-    Rows of the terms: r, the RMSE [mm] (``diverge_penalty_mm`` for a diverged run); the
+    Rows of the terms: r, the RMSE plus ``chatter_weight * du_rms`` [mm]
+    (``diverge_penalty_mm`` for a diverged run); the
     valve overdrive log1p(relu(u_peak/umax - 1)); u_rms [V] (both 0 for a diverged run).
     The overdrive grows with the log of the command, so that thousands of volts (a loop far
     off) cannot swamp the loss, yet keeps a slope: in log-gain space its derivative is
@@ -367,7 +371,8 @@ def make_runs(spec: Spec, cfg: TuneConfig, config: SimConfig):
         m = evaluate(ctrl, config, (gains, setup.params, setup.scenario, setup.model), sids, cids, seed,
                      window=window).metrics
         div = m.diverged
-        r = jnp.where(div, cfg.diverge_penalty_mm, m.rmse_mm)
+        err = m.rmse_mm + cfg.chatter_weight * m.du_rms if cfg.chatter_weight > 0 else m.rmse_mm
+        r = jnp.where(div, cfg.diverge_penalty_mm, err)
         umax = setup.params.plant.umax
         over = jnp.where(div, 0.0, jnp.log1p(jax.nn.relu(m.u_peak / umax - 1.0)))
         u = jnp.where(div, 0.0, m.u_rms)
