@@ -128,7 +128,7 @@ def test_every_method_runs_the_same_problem(tmp_path, method):
 
 
 def test_chatter_weight_charges_each_run_its_command_chatter():
-    """With ``chatter_weight`` w a run's error is its RMSE plus w times its du_rms, both computed
+    """With ``chatter_weight`` w a run's error is its RMSE plus w umax tanh(du_rms / umax), both computed
     here from the recorded trajectory (not from the engine's accumulators), and the CVaR ranks
     runs by that sum. BSC at 4x the paper's k1 limit-cycles inside the valve's range (test_engine):
     there the term adds tenths of a millimetre, at the paper design a few micrometres."""
@@ -154,7 +154,8 @@ def test_chatter_weight_charges_each_run_its_command_chatter():
             sel = col["t"] >= float(row.scenario.settle) - 1e-12
             rmse = 1e3 * np.sqrt(np.mean((col["x1d"] - col["y"])[sel] ** 2))
             du = np.diff(np.concatenate([[0.0], col["u"]]))[sel]
-            chatter.append(w * np.sqrt(np.mean(du ** 2)))
+            umax = float(row.params.plant.umax)
+            chatter.append(w * umax * np.tanh(np.sqrt(np.mean(du ** 2)) / umax))
             err.append(rmse + chatter[-1])
         phi = jnp.log(jnp.array([k1 if n == "k1" else float(getattr(paper, n)[0]) for n in cfg.gains]))
         assert float(f_loss(phi, batch)[0]) == pytest.approx(max(err), rel=1e-9)  # the worst half of two runs

@@ -14,9 +14,11 @@ method and its budget. The procedure:
 2. Parameters: the tuned gains in log space, ``gain = exp(phi)``, clipped to
    ``[log lo, log hi]`` (positive gains, bounds respected).
 3. Loss over the batch of per-run errors r_i [mm]: the RMSE plus ``chatter_weight`` times
-   the run's du_rms [V] (the command's sample-to-sample change, which a limit cycle inside
-   the valve's range drives to volts while the RMSE stays small; 0 by default), a diverged
-   run counting as ``diverge_penalty_mm``: ``mse`` mean of r^2, ``rmse`` mean of r, or
+   the run's chatter ``umax * tanh(du_rms / umax)`` [V] (du_rms, the command's
+   sample-to-sample change, which a limit cycle inside the valve's range drives to volts
+   while the RMSE stays small; bounded at umax, so that the kilovolts a loop far off
+   commands cannot swamp the tracking error; 0 by default), a diverged run counting as
+   ``diverge_penalty_mm``: ``mse`` mean of r^2, ``rmse`` mean of r, or
    ``cvar`` the mean of the worst (1 - alpha) share (robust design); plus optional penalties
    ``effort_weight * mean(u_rms^2)`` and ``saturation_weight * mean(log1p(relu(u_peak/umax - 1))^2)``.
 4. Gradient (methods gradient and adam): forward mode (``jax.jacfwd``, one tangent per
@@ -355,7 +357,7 @@ def _rows_with_derivative(r, over, cfg: TuneConfig):
 def make_runs(spec: Spec, cfg: TuneConfig, config: SimConfig):
     """runs(phi, batch, window=None) -> (per-run terms (3, rows), aux): the loss's per-run pieces.
 
-    Rows of the terms: r, the RMSE plus ``chatter_weight * du_rms`` [mm]
+    Rows of the terms: r, the RMSE plus ``chatter_weight * umax * tanh(du_rms / umax)`` [mm]
     (``diverge_penalty_mm`` for a diverged run); the
     valve overdrive log1p(relu(u_peak/umax - 1)); u_rms [V] (both 0 for a diverged run).
     The overdrive grows with the log of the command, so that thousands of volts (a loop far
@@ -371,9 +373,12 @@ def make_runs(spec: Spec, cfg: TuneConfig, config: SimConfig):
         m = evaluate(ctrl, config, (gains, setup.params, setup.scenario, setup.model), sids, cids, seed,
                      window=window).metrics
         div = m.diverged
-        err = m.rmse_mm + cfg.chatter_weight * m.du_rms if cfg.chatter_weight > 0 else m.rmse_mm
-        r = jnp.where(div, cfg.diverge_penalty_mm, err)
         umax = setup.params.plant.umax
+        # linear in du_rms up to a few volts (tanh(0.3) = 0.29), at most umax: the linear term let the
+        # nominal BSC start's kilovolt commands set a 250 mm loss, and the gradient followed it to k1 = 12
+        chatter = umax * jnp.tanh(m.du_rms / umax)
+        err = m.rmse_mm + cfg.chatter_weight * chatter if cfg.chatter_weight > 0 else m.rmse_mm
+        r = jnp.where(div, cfg.diverge_penalty_mm, err)
         over = jnp.where(div, 0.0, jnp.log1p(jax.nn.relu(m.u_peak / umax - 1.0)))
         u = jnp.where(div, 0.0, m.u_rms)
         growth = None
