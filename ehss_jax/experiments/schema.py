@@ -138,8 +138,9 @@ TUNE: dict[str, Key] = {
     "gains": Key(list, doc="the gains to tune"), "init": Key(dict), "bounds": Key(dict),
     "loss": Key(str, choices=LOSSES), "alpha": Key(float, 0.0, 0.99, doc="CVaR level"),
     "effort_weight": Key(float, 0.0), "saturation_weight": Key(float, 0.0),
-    "diverge_penalty_mm": Key(float, 0.0, lo_open=True),
-    "chatter_weight": Key(float, 0.0, 1e3, doc="mm added to a run's error per V of its du_rms (valve chatter)"), "optimizer": Key(str, choices=OPTIMIZERS),
+    "diverge_penalty_mm": Key(float, 0.0, lo_open=True), "optimizer": Key(str, choices=OPTIMIZERS),
+    "chatter_weight": Key(float, 0.0, 1e3, doc="mm added to a run's error per V of its chatter, "
+                          "umax tanh(du_rms / umax)"),
     "learning_rate": Key(float, 0.0, 10.0, lo_open=True), "schedule": Key(str, choices=SCHEDULES),
     "steps": Key(int, 1, 100000), "clip": Key(float, 0.0, lo_open=True), "validation_n": Key(int, 1, 1 << 20),
     "mode": Key(str, choices=MODES),

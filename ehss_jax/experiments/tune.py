@@ -88,7 +88,7 @@ class TuneConfig:
     effort_weight: float = 0.0
     saturation_weight: float = 1.0
     diverge_penalty_mm: float = 100.0
-    chatter_weight: float = 0.0  # mm of a run's error per V of its du_rms (module docstring, item 3)
+    chatter_weight: float = 0.0  # mm of a run's error per V of its bounded du_rms (module docstring, item 3)
     optimizer: str = "adam"
     learning_rate: float = 0.05
     schedule: str = "cosine"
