@@ -143,7 +143,9 @@ def test_metrics_match_recorded_trajectory():
 
 
 def test_du_rms_exposes_a_chattering_loop_that_rmse_hides():
-    """BSC at 4x the paper's k1 on the nominal plant (clean sensors, float64) limit-cycles inside
+    """A fixed BSC design (k1 160 1/s, k2 1.1e4 N s/m, k3 560: the robust design of session 14, set
+    here so the check does not follow the shipped gains) at 4x its k1 on the nominal plant (clean
+    sensors, float64) limit-cycles inside
     the valve's range: no saturation and an RMSE within 3x the paper design's, while the command's
     sample-to-sample change is orders of magnitude larger (at 3x it is not yet a cycle, at 6x the
     valve saturates). The cycle is checked on the recorded command itself (its high-frequency
@@ -151,7 +153,8 @@ def test_du_rms_exposes_a_chattering_loop_that_rmse_hides():
     params = SETUP.params._replace(sensors=SENSOR_PRESETS["clean"])
     cfg = SHORT._replace(record_every=1)
     out = {}
-    for name, g in (("paper", SETUP.bsc), ("fast", SETUP.bsc._replace(k1=4.0 * SETUP.bsc.k1))):
+    base = SETUP.bsc._replace(k1=160.0, k2=1.1e4, k3=560.0)
+    for name, g in (("paper", base), ("fast", base._replace(k1=4.0 * base.k1))):
         res = E.simulate_jit("bsc", g, params, SCEN, KEY, cfg)
         tr = np.asarray(res.trajectory)
         col = {f: tr[:, i] for i, f in enumerate(TRAJ_FIELDS)}

@@ -130,8 +130,9 @@ def test_every_method_runs_the_same_problem(tmp_path, method):
 def test_chatter_weight_charges_each_run_its_command_chatter():
     """With ``chatter_weight`` w a run's error is its RMSE plus w umax tanh(du_rms / umax), both computed
     here from the recorded trajectory (not from the engine's accumulators), and the CVaR ranks
-    runs by that sum. BSC at 4x the paper's k1 limit-cycles inside the valve's range (test_engine):
-    there the term adds tenths of a millimetre, at the paper design a few micrometres."""
+    runs by that sum. A fixed BSC design (test_engine's, not the shipped gains) at 4x its k1
+    limit-cycles inside the valve's range: there the term adds tenths of a millimetre, at the
+    design itself a few micrometres."""
     from ehss_jax.simulate import TRAJ_FIELDS, row_key, simulate_jit
 
     w = 0.1
@@ -142,12 +143,13 @@ def test_chatter_weight_charges_each_run_its_command_chatter():
     setup, sids, cids, seed = batch
     f_loss = jax.jit(make_loss(spec, cfg, spec.config()))
     rec = spec.config()._replace(record_every=1)
-    paper = setup.gains("bsc")
-    for k1 in (float(paper.k1[0]), 4.0 * float(paper.k1[0])):
+    base = {"k1": 160.0, "k2": 1.1e4, "k3": 560.0}  # tuned gains: all three, so phi sets them
+    for fast in (False, True):
+        gains = {**base, "k1": 4.0 * base["k1"] if fast else base["k1"]}
         err, chatter = [], []
         for i in range(len(sids)):
             row = jax.tree_util.tree_map(lambda x: x[i] if np.ndim(x) else x, setup)
-            g = row.gains("bsc")._replace(k1=k1)
+            g = row.gains("bsc")._replace(**gains)
             tr = np.asarray(simulate_jit("bsc", g, row.params, row.scenario, row_key(seed, sids[i], cids[i]), rec,
                                          row.model).trajectory)
             col = {f: tr[:, j] for j, f in enumerate(TRAJ_FIELDS)}
@@ -157,9 +159,9 @@ def test_chatter_weight_charges_each_run_its_command_chatter():
             umax = float(row.params.plant.umax)
             chatter.append(w * umax * np.tanh(np.sqrt(np.mean(du ** 2)) / umax))
             err.append(rmse + chatter[-1])
-        phi = jnp.log(jnp.array([k1 if n == "k1" else float(getattr(paper, n)[0]) for n in cfg.gains]))
+        phi = jnp.log(jnp.array([gains[n] for n in cfg.gains]))
         assert float(f_loss(phi, batch)[0]) == pytest.approx(max(err), rel=1e-9)  # the worst half of two runs
-        assert (max(chatter) > 0.2) if k1 > float(paper.k1[0]) else (max(chatter) < 0.01)
+        assert (max(chatter) > 0.2) if fast else (max(chatter) < 0.01)
 
 
 @pytest.mark.slow  # an 80-evaluation tuning run: about 60 s
