@@ -374,10 +374,11 @@ def make_runs(spec: Spec, cfg: TuneConfig, config: SimConfig):
                      window=window).metrics
         div = m.diverged
         umax = setup.params.plant.umax
-        # linear in du_rms up to a few volts (tanh(0.3) = 0.29), at most umax: the linear term let the
-        # nominal BSC start's kilovolt commands set a 250 mm loss, and the gradient followed it to k1 = 12
-        chatter = umax * jnp.tanh(m.du_rms / umax)
-        err = m.rmse_mm + cfg.chatter_weight * chatter if cfg.chatter_weight > 0 else m.rmse_mm
+        err = m.rmse_mm
+        if cfg.chatter_weight > 0:
+            # linear in du_rms up to a few volts (tanh(0.3) = 0.29), at most umax: a linear term let the
+            # nominal BSC start's kilovolt commands set a 247 mm loss, and the gradient followed it to k1 = 12
+            err = err + cfg.chatter_weight * umax * jnp.tanh(m.du_rms / umax)
         r = jnp.where(div, cfg.diverge_penalty_mm, err)
         over = jnp.where(div, 0.0, jnp.log1p(jax.nn.relu(m.u_peak / umax - 1.0)))
         u = jnp.where(div, 0.0, m.u_rms)
