@@ -12,7 +12,7 @@ import pytest
 
 from ehss_jax import cli
 from ehss_jax.experiments.spec import SpecError, parse_spec
-from ehss_jax.experiments.tune import make_batch, make_loss, run_tune, tune_config
+from ehss_jax.experiments.tune import make_batch, make_loss, make_runs, run_tune, tune_config
 
 GAINS = {"pid": ["kp", "ki", "kd"], "bsc": ["k1", "k2", "k3"], "wfc": ["k1", "k2s1", "k3s1", "kI", "gamma1", "G4"]}
 
@@ -72,6 +72,82 @@ def test_gradient_matches_central_differences(ctrl):
     r_loss = make_loss(spec, cfg, rev_cfg)
     g_rev = np.asarray(jax.jit(jax.grad(lambda p: r_loss(p, batch)[0]))(phi))
     np.testing.assert_allclose(g_rev, g_fwd, rtol=1e-6, atol=1e-9 * scale)
+
+
+@pytest.mark.parametrize("mode", ["forward", "reverse"])
+def test_each_runs_derivative_is_capped_at_its_log_sensitivity(mode):
+    """Per-run contributions a_i exp(b_i . phi), whose log-sensitivity is exactly |b_i|: with a cap
+    c each run's gradient is scaled to at most c times its value (rows with |b_i| > c shrink to
+    c / |b_i|, the rest are their own), a NaN derivative counts as zero without touching the
+    other runs, and with cap 0 the result is the plain gradient of the sum. Per-run copies of
+    phi (reverse mode) and per-gain tangents (forward mode) give the same rows."""
+    from ehss_jax.experiments.tune import TuneConfig, _capped_gradient
+
+    a = np.array([0.3, 1.0, 2.0, 0.5])
+    b = np.array([[1.0, -2.0, 0.5], [200.0, 10.0, 0.0], [0.0, 0.0, 3.0], [-40.0, 30.0, 0.0]])  # |b|: 2.3, 200, 3, 50
+    phi = np.array([0.1, -0.2, 0.05])
+    cfg = TuneConfig(controller="pid", gains=["kp", "ki", "kd"], mode=mode)
+
+    def contrib(p):  # phi (3,) or one copy per run (4, 3)
+        return jnp.asarray(a) * jnp.exp(jnp.sum(jnp.asarray(b) * p, axis=-1))
+
+    v = a * np.exp(b @ phi)
+    rows = v[:, None] * b  # each run's own gradient
+    for cap in (0.0, 20.0, 60.0):
+        scale = np.ones(4) if cap == 0 else np.minimum(1.0, cap / np.linalg.norm(b, axis=1))
+        val, g = _capped_gradient(contrib, jnp.asarray(phi), 4, cfg, cap)
+        assert float(val) == pytest.approx(v.sum(), rel=1e-12)
+        np.testing.assert_allclose(np.asarray(g), (rows * scale[:, None]).sum(0), rtol=1e-10)
+    assert np.linalg.norm(b[1]) > 60 and 20 < np.linalg.norm(b[3]) < 60  # run 1 capped at both caps, run 3 at 20 only
+
+    def with_nan(p):  # run 2's derivative is NaN (sqrt at 0, times 0), its value finite
+        z = jnp.sqrt(jnp.sum((p if p.ndim == 1 else p[2]) * 0.0))
+        return contrib(p).at[2].add(z)
+    _, g = _capped_gradient(with_nan, jnp.asarray(phi), 4, cfg, 0.0)
+    np.testing.assert_allclose(np.asarray(g), rows[[0, 1, 3]].sum(0), rtol=1e-10)
+
+
+def test_quantiser_noise_model():
+    """The 1 um quantiser's error on a signal crossing thousands of levels is uniform, mean 0 and
+    variance q^2/12 (Widrow); quantiser_as_noise adds that variance to the position noise and
+    switches the quantiser off, leaving every other sensor setting as it was."""
+    from ehss_jax.model.params import SENSOR_PRESETS
+    from ehss_jax.model.sensors import quantise, quantiser_as_noise
+
+    q = 1e-6
+    y = np.linspace(0.0, 0.0123456, 200_001)  # about 12 000 levels, not commensurate with q
+    e = np.asarray(quantise(jnp.asarray(y), q)) - y
+    assert abs(e.mean()) < 0.01 * q and np.var(e) == pytest.approx(q * q / 12, rel=0.01)
+    bench = SENSOR_PRESETS["bench"]._replace(pos_noise=3e-7)
+    s = quantiser_as_noise(bench)
+    assert float(s.pos_quant) == 0.0
+    assert float(s.pos_noise) == pytest.approx(np.sqrt(3e-7 ** 2 + q * q / 12), rel=1e-12)
+    assert s[2:] == bench[2:]
+
+
+def test_noise_model_gradient_follows_the_quantised_loss():
+    """With tune.quantiser = "noise" the gradient is the noise model's and the value the quantised
+    loop's, what the forward pass gives (to rounding); that gradient matches central differences of
+    the quantised loss at steps of 1e-2 log units (a scale where the quantiser's level crossings
+    average out; below it the quantised loss is rough, benchmarks/RESULTS.md, session 17)."""
+    from ehss_jax.experiments.tune import _grad_fn
+
+    text = tune_text("pid", tune_extra='loss = "cvar"\nalpha = 0.5\nquantiser = "noise"\n',
+                     head_extra="[sampling]\nn = 4\n[params.plant]\n"
+                                "m = { dist = \"loguniform\", low = 30.0, high = 120.0 }",
+                     sensors="bench", duration=1.0)
+    spec, cfg = spec_and_cfg(text)
+    assert cfg.quantiser == "noise" and cfg.method == "gradient"
+    batch = make_batch(spec, spec.seed, spec.n_samples)
+    f = jax.jit(lambda p: make_loss(spec, cfg, spec.config())(p, batch)[0])
+    phi = jnp.log(jnp.array([cfg.init[n] for n in cfg.gains]))
+    v, g = jax.jit(_grad_fn(spec, cfg, spec.config(), stability=False))(phi, batch, None)
+    smooth = float(jax.jit(lambda p: make_runs(spec, cfg, spec.config())(p, batch, smooth=True)[1]["loss"])(phi))
+    assert float(v) == pytest.approx(float(f(phi)), rel=1e-13)
+    assert abs(smooth - float(f(phi))) > 1e-9 * abs(smooth)  # the model's own value is another number
+    h = 1e-2
+    fd = np.array([(float(f(phi.at[i].add(h))) - float(f(phi.at[i].add(-h)))) / (2 * h) for i in range(len(phi))])
+    np.testing.assert_allclose(np.asarray(g), fd, rtol=0.02, atol=0.02 * np.abs(fd).max())
 
 
 def test_tuning_lowers_the_loss_and_is_reproducible(tmp_path):
@@ -222,10 +298,24 @@ def test_chattering_start_is_brought_back_on_every_plant(tmp_path, monkeypatch):
     monkeypatch.setitem(optimisers.RUNNERS, "gradient", spy)
     info = run_tune(spec, cfg, tmp_path / "u", log=lambda s: None)
     informed, plain = seen["fields"]
-    train = make_batch(spec, spec.seed, spec.n_samples, corners=True)
-    loss_plain = make_loss(spec, cfg, spec.config(), stability=False)
+    # the plain field, written out here: each run's (RMSE + overdrive^2) / n, its pathwise derivative
+    # by jacfwd, capped at log_sensitivity_cap times its value (the default 50), summed
+    tsetup, tsids, tcids, tseed = make_batch(spec, spec.seed, spec.n_samples, corners=True)
+    umax = float(np.asarray(tsetup.params.plant.umax).ravel()[0])
+
+    def contributions(p):
+        g = tsetup.gains("pid")._replace(**{n: jnp.exp(p[i]) for i, n in enumerate(cfg.gains)})
+        m = evaluate("pid", spec.config(), (g, tsetup.params, tsetup.scenario, tsetup.model), tsids, tcids, tseed).metrics
+        r = jnp.where(m.diverged, cfg.diverge_penalty_mm, m.rmse_mm)
+        over = jnp.where(m.diverged, 0.0, jnp.log1p(jnp.maximum(m.u_peak / umax - 1.0, 0.0)))
+        return (r + cfg.saturation_weight * over ** 2) / r.shape[0]
+
     phi0 = jnp.log(jnp.array([cfg.init[n] for n in cfg.gains]))
-    ref = np.asarray(jax.jit(jax.jacfwd(lambda p: loss_plain(p, train)[0]))(phi0))
+    v = np.asarray(contributions(phi0))
+    J = np.asarray(jax.jit(jax.jacfwd(contributions))(phi0))
+    scale = np.minimum(1.0, 50.0 * np.abs(v) / np.linalg.norm(J, axis=1))
+    assert cfg.log_sensitivity_cap == 50.0 and np.any(scale < 1.0)  # the default cap acts at this start
+    ref = (J * scale[:, None]).sum(0)
     np.testing.assert_allclose(plain, ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())
     assert np.linalg.norm(informed - ref) > 0.1 * np.linalg.norm(ref)  # the other field
     assert seen["prices"] == (5.0, 4.0, None)  # the RMSE loss: every run has a derivative, no tail plan

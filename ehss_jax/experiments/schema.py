@@ -156,6 +156,10 @@ TUNE: dict[str, Key] = {
     "sign_step": Key(float, 0.0, 2.0, doc="method gradient: the gradient's-sign step per gain tried when the "
                      "quasi-Newton step fails [log units]; 0: off"),
     "stability": Key(bool, doc="method gradient: an unstable run's gradient is its linearised loop's stabilising direction"),
+    "quantiser": Key(str, choices=("straight-through", "noise"), doc="method gradient: differentiate the position "
+                     "quantiser straight through, or its additive-noise model (variance q^2/12)"),
+    "log_sensitivity_cap": Key(float, 0.0, 1e6, doc="method gradient: each run's derivative at most this many times "
+                               "its loss contribution per log unit of gains; 0: off"),
     "pathwise_fallback": Key(bool, doc="method gradient with stability: where the stability-informed gradient's steps "
                              "fail, the plain pathwise gradient is tried (and kept while it gives steps)"),
 }

@@ -26,8 +26,13 @@ method and its budget. The procedure:
    ``where`` that penalises it) or reverse mode (``jax.grad`` through a
    ``jax.checkpoint``-ed scan), optionally truncated to a sensitivity window (a runtime
    argument, so one compiled program serves every window); non-finite entries zeroed.
-   Quantisation passes gradients straight through; |x2| and square roots are smooth or
-   guarded in the model itself. Method gradient with ``stability`` (the default) makes it
+   Quantisation passes gradients straight through, or, for method gradient with
+   ``quantiser = "noise"``, the gradient is that of the quantiser's additive-noise model
+   (:func:`ehss_jax.model.sensors.quantiser_as_noise`), the value still the quantised
+   loop's; |x2| and square roots are smooth or guarded in the model itself. Method gradient
+   caps each run's derivative at ``log_sensitivity_cap`` times its contribution to the loss
+   (:func:`_capped_gradient`): the few runs whose error is rough at small scale otherwise set
+   the batch's direction. Method gradient with ``stability`` (the default) makes it
    stability-informed: a run whose frozen linearised loop grows (:mod:`ehss_jax.stability`)
    takes its stabilising direction instead of its pathwise derivative (:func:`_stabilising`).
    With ``pathwise_fallback`` (the default) the plain pathwise gradient is the method's
@@ -67,6 +72,7 @@ import optax
 from .._version import __version__
 from .gains import write_gains_file
 from ..model.params import FIELDS, GAINS_TYPES, SimConfig, suggest
+from ..model.sensors import quantiser_as_noise
 from ..simulate import evaluate
 from . import schema
 from .schema import Key, SpecError, check, check_table
@@ -103,6 +109,8 @@ class TuneConfig:
     window_s: float = 0.1
     sign_step: float = 0.1  # method gradient: the sign step per gain when the quasi-Newton step fails
     stability: bool = True  # method gradient: stability-informed per-run gradients (make_runs)
+    quantiser: str = "straight-through"  # method gradient: the quantiser's derivative ("noise": _smoothed)
+    log_sensitivity_cap: float = 50.0  # method gradient: a run's derivative at most this times its value (_capped_gradient)
     pathwise_fallback: bool = True  # method gradient with stability: the plain gradient where the informed one fails
     corners: bool = False
     validation_corners: bool = False  # the verdict covers the box's directed corners too
@@ -323,12 +331,26 @@ def tail_size(cfg: TuneConfig, n: int) -> int:
     return max(1, int(math.ceil((1.0 - cfg.alpha) * n)))
 
 
-def _aggregate(r, cfg: TuneConfig):
+def _tail_mask(r, cfg: TuneConfig):
+    """The runs the CVaR averages: the worst :func:`tail_size` of them."""
+    idx = jax.lax.top_k(r, tail_size(cfg, r.shape[0]))[1]
+    return jnp.zeros(r.shape, bool).at[idx].set(True)
+
+
+def _contributions(terms, cfg: TuneConfig, n: int, tail=None):
+    """(objective, penalties) per run, each summing over the batch to its part of the loss (item 3).
+
+    ``terms`` from :func:`make_runs` for n runs or a sub-batch of them; ``tail`` the CVaR's
+    runs where the rows are a sub-batch (None: found here). Per run, so that a method can
+    weigh each run's derivative (:func:`_capped_gradient`)."""
+    r, over, u = terms
     if cfg.loss == "mse":
-        return jnp.mean(r * r)
-    if cfg.loss == "rmse":
-        return jnp.mean(r)
-    return jnp.mean(jax.lax.top_k(r, tail_size(cfg, r.shape[0]))[0])
+        base = r * r / n
+    elif cfg.loss == "rmse":
+        base = r / n
+    else:
+        base = jnp.where(_tail_mask(r, cfg) if tail is None else tail, r, 0.0) / tail_size(cfg, n)
+    return base, (cfg.effort_weight * u * u + cfg.saturation_weight * over * over) / n
 
 
 def _tail_only(cfg: TuneConfig) -> bool:
@@ -349,8 +371,7 @@ def _rows_with_derivative(r, over, cfg: TuneConfig):
     if not _tail_only(cfg):
         every = jnp.ones(r.shape, bool)
         return every, every
-    idx = jax.lax.top_k(r, tail_size(cfg, r.shape[0]))[1]  # the very runs _aggregate averages
-    tail = jnp.zeros(r.shape, bool).at[idx].set(True)
+    tail = _tail_mask(r, cfg)
     return tail | ((over > 0) & (cfg.saturation_weight > 0)), tail
 
 
@@ -367,9 +388,12 @@ def make_runs(spec: Spec, cfg: TuneConfig, config: SimConfig):
     """
     ctrl = cfg.controller
 
-    def runs(phi, batch, window=None, stability=False):
+    def runs(phi, batch, window=None, stability=False, smooth=False):
         setup, sids, cids, seed = batch
-        gains = setup.gains(ctrl)._replace(**{n: jnp.exp(phi[i]) for i, n in enumerate(cfg.gains)})
+        if smooth:  # the quantiser's noise model: only ever differentiated (_smoothed)
+            setup = setup._replace(sensors=quantiser_as_noise(setup.sensors))
+        # phi (k,) for every run alike, or (rows, k): one copy per run, whose derivative is that run's own
+        gains = setup.gains(ctrl)._replace(**{n: jnp.exp(phi[..., i]) for i, n in enumerate(cfg.gains)})
         m = evaluate(ctrl, config, (gains, setup.params, setup.scenario, setup.model), sids, cids, seed,
                      window=window).metrics
         div = m.diverged
@@ -385,10 +409,9 @@ def make_runs(spec: Spec, cfg: TuneConfig, config: SimConfig):
         growth = None
         if stability:
             r, over, growth = _stabilising(phi, cfg, setup, config, (r, over))
-        base = _aggregate(r, cfg)
-        total = base + cfg.effort_weight * jnp.mean(u * u) + cfg.saturation_weight * jnp.mean(over * over)
+        base, pen = _contributions((r, over, u), cfg, r.shape[0])
         needed, tail = _rows_with_derivative(r, over, cfg)
-        aux = {"loss": total, "objective": base, "n_diverged": jnp.sum(div),
+        aux = {"loss": jnp.sum(base) + jnp.sum(pen), "objective": jnp.sum(base), "n_diverged": jnp.sum(div),
                "median_rmse_mm": jnp.nanmedian(jnp.where(div, jnp.nan, m.rmse_mm)),
                "rows": {"needed": needed, "tail": tail}}  # per run (the tail gradient's plan)
         if growth is not None:
@@ -427,7 +450,7 @@ def _stabilising(phi, cfg, setup, config, terms):
     # growth's own derivative matter). Per gain a tangent in forward mode; with many gains
     # (reverse mode) one reverse pass per run costs less. The growth is evaluated once, here:
     # the outer derivative needs only J, so it enters as a term linear in phi.
-    ph0 = jax.lax.stop_gradient(phi)
+    ph0 = jax.lax.stop_gradient(phi if phi.ndim == 1 else phi[0])  # per-run copies (make_runs) are equal
     if cfg.mode == "forward":
         gr, J = jax.vmap(lambda t: jax.jvp(growth, (ph0,), (t,)), out_axes=(None, 1))(
             jnp.eye(ph0.shape[0], dtype=ph0.dtype))
@@ -438,7 +461,7 @@ def _stabilising(phi, cfg, setup, config, terms):
     # a growth below 1/duration amplifies less than e-fold over the run, so it cannot be what sets
     # the run's error (and a neutral mode, e.g. LuGre's memory at rest, measures about 0)
     unstable = gr > 1.0 / config.duration
-    step = (J @ (phi - ph0)) / norm  # value 0; derivative: the unit direction J/|J|
+    step = jnp.sum(J * (phi - ph0), axis=-1) / norm  # value 0; derivative: the unit direction J/|J|
     out = tuple(jnp.where(unstable, jax.lax.stop_gradient(T) * (1.0 + step), T) for T in terms)
     return (*out, gr)
 
@@ -501,18 +524,68 @@ def _memory(compiled) -> int | None:
         return None
 
 
+def _smoothed(cfg: TuneConfig) -> bool:
+    """Whether the gradient is that of the quantiser's noise model (``tune.quantiser = "noise"``,
+    :func:`ehss_jax.model.sensors.quantiser_as_noise`): method gradient only. Its value is
+    never used; the loss the method accepts steps on is the quantised loop's."""
+    return cfg.method == "gradient" and cfg.quantiser == "noise"
+
+
+def _capped(cfg: TuneConfig) -> bool:
+    """Whether each run's gradient is capped (:func:`_capped_gradient`): method gradient only."""
+    return cfg.method == "gradient" and cfg.log_sensitivity_cap > 0
+
+
+def _capped_gradient(contrib, phi, n_rows: int, cfg: TuneConfig, cap: float):
+    """(loss, gradient) of ``sum(contrib(phi))``, each run's derivative capped at ``cap`` times its value.
+
+    ``contrib(phi)`` returns per-run contributions that sum to the loss; with phi of shape
+    (rows, k) each run reads its own copy. A run whose derivative exceeds ``cap`` times its
+    contribution per log unit of gains claims that its error changes by a factor of e^cap
+    per log unit. That is not a slope the loss has at any step a method takes: the 1 um
+    quantiser and stiff bristles make a run's error rough on a scale of 1e-5 log units, and
+    the pathwise derivative measures that roughness. At robust_wfc's stalled gradient
+    incumbent (session 16) the tail runs' ratios were at most 15, except two at 140 to 4000
+    (one: |grad| 100 on an error of 0.29 mm, finite differences -1.5 at a step of 1e-3). That
+    one run set the batch's direction, and the true loss rose along it; capped anywhere from
+    5 to 50 the loss fell by 6 % within 0.2 log units. A cap of 10 also cut steep runs that
+    were right: on robust_bsc the method then stalled at a training loss of 1.22 against 0.96
+    (benchmarks/RESULTS.md, session 17); hence 50 by default. A capped run keeps its
+    direction, scaled to the cap; every other run's derivative is its own. ``cap`` 0: the
+    plain sum.
+
+    Per-run derivatives cost what the batch's does: in reverse mode each run's copy of phi
+    gets its own cotangent from the one adjoint sweep (measured: the same time as a shared
+    phi); in forward mode each tangent already carries every run's derivative.
+    """
+    if cfg.mode == "forward":
+        k = phi.shape[0]
+        v, G = jax.vmap(lambda t: jax.jvp(contrib, (phi,), (t,)), out_axes=(None, 1))(jnp.eye(k, dtype=phi.dtype))
+    else:
+        v, pull = jax.vjp(contrib, jnp.broadcast_to(phi, (n_rows, phi.shape[0])))
+        G = pull(jnp.ones_like(v))[0]
+    G = jnp.where(jnp.isfinite(G), G, 0.0)
+    if cap > 0:
+        norm = jnp.sqrt(jnp.sum(G * G, axis=1))
+        G = G * jnp.minimum(1.0, cap * jnp.abs(v) / jnp.maximum(norm, jnp.finfo(G.dtype).tiny))[:, None]
+    return jnp.sum(v), jnp.sum(G, axis=0)
+
+
 def _grad_fn(spec: Spec, cfg: TuneConfig, config: SimConfig, stability: bool | None = None):
     """(phi, batch, window) -> (loss, gradient), forward or reverse mode; stability-informed
-    for method gradient with ``cfg.stability`` (``stability`` True/False: regardless)."""
-    loss = make_loss(spec, cfg, config, stability=_stability_informed(cfg) if stability is None else stability)
-    if cfg.mode == "forward":
-        def fg(phi, batch, window):
-            g, aux = jax.jacfwd(loss, has_aux=True)(phi, batch, window)
-            return aux["loss"], g
-        return fg
+    for method gradient with ``cfg.stability`` (``stability`` True/False: regardless), and each
+    run's derivative capped with ``cfg.log_sensitivity_cap`` (:func:`_capped_gradient`)."""
+    stability = _stability_informed(cfg) if stability is None else stability
+    runs = make_runs(spec, cfg, config)
+    cap = cfg.log_sensitivity_cap if _capped(cfg) else 0.0
 
     def fg(phi, batch, window):
-        (v, _), g = jax.value_and_grad(loss, has_aux=True)(phi, batch, window)
+        def contrib(ph):
+            base, pen = _contributions(runs(ph, batch, window, stability, _smoothed(cfg))[0], cfg, batch[1].shape[0])
+            return base + pen
+        v, g = _capped_gradient(contrib, phi, batch[1].shape[0], cfg, cap)
+        if _smoothed(cfg):  # the value is the quantised loop's
+            v = runs(phi, batch)[1]["loss"]
         return v, g
     return fg
 
@@ -536,7 +609,7 @@ def tail_gradient(spec: Spec, cfg: TuneConfig, config: SimConfig, n: int, stabil
     other rows padding with no derivative (:func:`plan_rows`). m is fixed (the tail plus an
     eighth of the batch for overdriven runs), so one program serves every step; a step whose
     needed runs do not fit takes the whole batch's gradient. Half the runs of an alpha = 0.5
-    CVaR: about 0.6 of the price. Stability-informed as :func:`_grad_fn`.
+    CVaR: about 0.6 of the price. Stability-informed and capped as :func:`_grad_fn`.
     """
     if not _tail_only(cfg):
         return None
@@ -547,13 +620,13 @@ def tail_gradient(spec: Spec, cfg: TuneConfig, config: SimConfig, n: int, stabil
     runs = make_runs(spec, cfg, config)
     stability = _stability_informed(cfg) if stability is None else stability
 
-    def part(phi, sub, tail, window):
-        terms, _ = runs(phi, sub, window, stability)
-        return jnp.sum(jnp.where(tail, terms[0], 0.0)) / k + cfg.saturation_weight * jnp.sum(terms[1] ** 2) / n
+    def contrib(phi, sub, tail, window):
+        base, pen = _contributions(runs(phi, sub, window, stability, _smoothed(cfg))[0], cfg, n, tail)
+        return base + pen
 
-    if cfg.mode == "forward":
-        return m, lambda phi, sub, tail, window: jax.jacfwd(part)(phi, sub, tail, window)
-    return m, jax.grad(part)
+    cap = cfg.log_sensitivity_cap if _capped(cfg) else 0.0
+    return m, lambda phi, sub, tail, window: _capped_gradient(
+        lambda ph: contrib(ph, sub, tail, window), phi, m, cfg, cap)[1]
 
 
 def plan_rows(needed, m: int):

@@ -29,6 +29,20 @@ def quantise(y, q):
     return y + jax.lax.stop_gradient(yq - y)
 
 
+def quantiser_as_noise(s: SensorParams) -> SensorParams:
+    """The sensors with the position quantiser replaced by its additive-noise model.
+
+    A quantiser of step q whose input crosses many levels adds an error that is nearly
+    white and uniform on [-q/2, q/2] (Widrow's model), variance q^2/12; here it joins the
+    position noise, drawn from the same normals. Not a model the engine simulates: tune's
+    method gradient differentiates it (``tune.quantiser = "noise"``), because the pathwise
+    derivative of the quantised loop, straight-through or not, measures level crossings that
+    move with every 1e-5 of a gain (benchmarks/RESULTS.md, session 17).
+    """
+    return s._replace(pos_quant=jnp.zeros_like(s.pos_quant),
+                      pos_noise=jnp.sqrt(s.pos_noise * s.pos_noise + s.pos_quant * s.pos_quant / 12.0))
+
+
 def measure(x, ym_prev, v_f, noise, s: SensorParams, dt):
     """Sample the plant.
 
