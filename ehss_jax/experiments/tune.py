@@ -363,7 +363,7 @@ def _stability_informed(cfg: TuneConfig) -> bool:
     return cfg.stability and cfg.method == "gradient"
 
 
-def _rows_with_derivative(r, over, cfg: TuneConfig):
+def _rows_with_derivative(r, over, cfg: TuneConfig, tail=None):
     """(needed, tail) per run. The CVaR averages the tail; with no effort term a run outside
     it enters the loss only through its overdrive, whose derivative is zero while its valve
     stays within the limits (relu). So the loss's gradient is that of the needed runs alone
@@ -371,7 +371,7 @@ def _rows_with_derivative(r, over, cfg: TuneConfig):
     if not _tail_only(cfg):
         every = jnp.ones(r.shape, bool)
         return every, every
-    tail = _tail_mask(r, cfg)
+    tail = _tail_mask(r, cfg) if tail is None else tail
     return tail | ((over > 0) & (cfg.saturation_weight > 0)), tail
 
 
@@ -409,8 +409,9 @@ def make_runs(spec: Spec, cfg: TuneConfig, config: SimConfig):
         growth = None
         if stability:
             r, over, growth = _stabilising(phi, cfg, setup, config, (r, over))
-        base, pen = _contributions((r, over, u), cfg, r.shape[0])
-        needed, tail = _rows_with_derivative(r, over, cfg)
+        tail = _tail_mask(r, cfg) if cfg.loss == "cvar" else None  # once, for the loss and the plan
+        base, pen = _contributions((r, over, u), cfg, r.shape[0], tail)
+        needed, tail = _rows_with_derivative(r, over, cfg, tail)
         aux = {"loss": jnp.sum(base) + jnp.sum(pen), "objective": jnp.sum(base), "n_diverged": jnp.sum(div),
                "median_rmse_mm": jnp.nanmedian(jnp.where(div, jnp.nan, m.rmse_mm)),
                "rows": {"needed": needed, "tail": tail}}  # per run (the tail gradient's plan)
@@ -531,9 +532,19 @@ def _smoothed(cfg: TuneConfig) -> bool:
     return cfg.method == "gradient" and cfg.quantiser == "noise"
 
 
-def _capped(cfg: TuneConfig) -> bool:
-    """Whether each run's gradient is capped (:func:`_capped_gradient`): method gradient only."""
-    return cfg.method == "gradient" and cfg.log_sensitivity_cap > 0
+def _cap(cfg: TuneConfig) -> float:
+    """The cap on each run's derivative (:func:`_capped_gradient`): method gradient only; 0: none."""
+    return cfg.log_sensitivity_cap if cfg.method == "gradient" else 0.0
+
+
+def _contributions_of(runs, cfg: TuneConfig, stability: bool, n: int, batch, window, tail=None):
+    """``phi -> per-run contributions`` (:func:`_contributions`) of ``batch``, the function the
+    gradient programs differentiate: stability-informed as asked, of the quantiser's noise model
+    with ``tune.quantiser = "noise"``."""
+    def contrib(phi):
+        base, pen = _contributions(runs(phi, batch, window, stability, _smoothed(cfg))[0], cfg, n, tail)
+        return base + pen
+    return contrib
 
 
 def _capped_gradient(contrib, phi, n_rows: int, cfg: TuneConfig, cap: float):
@@ -577,13 +588,10 @@ def _grad_fn(spec: Spec, cfg: TuneConfig, config: SimConfig, stability: bool | N
     run's derivative capped with ``cfg.log_sensitivity_cap`` (:func:`_capped_gradient`)."""
     stability = _stability_informed(cfg) if stability is None else stability
     runs = make_runs(spec, cfg, config)
-    cap = cfg.log_sensitivity_cap if _capped(cfg) else 0.0
 
     def fg(phi, batch, window):
-        def contrib(ph):
-            base, pen = _contributions(runs(ph, batch, window, stability, _smoothed(cfg))[0], cfg, batch[1].shape[0])
-            return base + pen
-        v, g = _capped_gradient(contrib, phi, batch[1].shape[0], cfg, cap)
+        n = batch[1].shape[0]
+        v, g = _capped_gradient(_contributions_of(runs, cfg, stability, n, batch, window), phi, n, cfg, _cap(cfg))
         if _smoothed(cfg):  # the value is the quantised loop's
             v = runs(phi, batch)[1]["loss"]
         return v, g
@@ -620,13 +628,8 @@ def tail_gradient(spec: Spec, cfg: TuneConfig, config: SimConfig, n: int, stabil
     runs = make_runs(spec, cfg, config)
     stability = _stability_informed(cfg) if stability is None else stability
 
-    def contrib(phi, sub, tail, window):
-        base, pen = _contributions(runs(phi, sub, window, stability, _smoothed(cfg))[0], cfg, n, tail)
-        return base + pen
-
-    cap = cfg.log_sensitivity_cap if _capped(cfg) else 0.0
     return m, lambda phi, sub, tail, window: _capped_gradient(
-        lambda ph: contrib(ph, sub, tail, window), phi, m, cfg, cap)[1]
+        _contributions_of(runs, cfg, stability, n, sub, window, tail), phi, m, cfg, _cap(cfg))[1]
 
 
 def plan_rows(needed, m: int):
