@@ -85,7 +85,9 @@ def main(argv=None):
                       f"training {info['loss_after']:.4g} ({info['stopped']}, {info['evaluations']:.0f} evaluations, "
                       f"{info['wall_s']:.1f} s)",
                       flush=True)
-        budget = f"{cfg.budget_s:g} s" if cfg.budget_s else f"{cfg.max_evals:g} evaluations"
+        # whichever of the two limits is set; with both, whichever a method meets first
+        budget = " or ".join(x for x in (f"{cfg.budget_s:g} s" if cfg.budget_s else "",
+                                         f"{cfg.max_evals:g} evaluations" if cfg.max_evals else "") if x)
         lines += [f"\n### {base.name} ({cfg.controller}, {budget} per run)\n",
                   "| seed | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
         for i, seed in enumerate(seeds):
