@@ -41,7 +41,8 @@ sweep-nominal: $(STAMP)
 # procedure over the Monte Carlo box (sweeps/robust_*.toml) with method gradient and with
 # nelder-mead at the same budget; per controller the lower validation loss is kept, with the
 # provenance of both. BSC runs before w/FC, whose candidate starts are BSC's designs.
-# About 13 minutes on 2 cores (13 min 4 s on 2026-12-15); reproducible bit for bit on one machine (the budget counts evaluations; another CPU can round a gradient otherwise and take another path: benchmarks/RESULTS.md, session 18).
+# About 13 minutes on 2 cores (13 min 4 s on 2026-12-15); reproducible bit for bit on one machine (the
+# budget counts evaluations; another CPU can round a gradient otherwise and take another path: RESULTS, session 18).
 robust-gains: $(STAMP)
 	for c in pid bsc wfc; do for m in gradient nelder-mead; do \
 		$(BIN)/ehss tune sweeps/robust_$$c.toml --quiet --method $$m --out results/robust/robust_$$c/$$m || exit 1; \
