@@ -19,7 +19,9 @@ install: $(STAMP)
 # compiling, which is single-threaded, so the two cores compile side by side.
 # The checks marked slow (the longest end-to-end ones: killed and distributed sweeps, a whole
 # tuning run, second-order programs) are left to `make test-slow`, so that the suite of `make test`
-# stays under 6 minutes here (232 to 348 s of pytest in sessions 15 and 16); .ci/run runs both, `make test-all` both in one session.
+# stays under 6 minutes here in the machine's faster phases (232 to 348 s of pytest in sessions 15
+# to 17), not in its slower ones (604 to 719 s in sessions 18 and 19: issue 10 stays open on it);
+# .ci/run runs both, `make test-all` both in one session.
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -n auto --dist loadfile -m "not slow"
 
