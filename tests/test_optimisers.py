@@ -75,6 +75,33 @@ def test_ray_tries_longer_then_shorter_steps_within_its_limits():
     assert list(opt._ray(1.5, 0.02, 2.0))[:2] == [1.0, 0.3]  # 2 x 1.5 exceeds the cap
 
 
+@pytest.mark.parametrize("centre, tried, second_gradient_at", [(3.0, [0.5, 1.0, 2.0], 2.0),
+                                                              (1.2, [0.5, 1.0, 2.0], 1.0)])
+def test_expand_doubles_a_lowering_step_while_the_loss_keeps_falling(centre, tried, second_gradient_at):
+    """f = (x - c)^2 from 0, whose first step is the normalised gradient times 0.5: x = 0.5
+    lowers the loss. With ``expand`` the step doubles while each doubling lowers it more, up to
+    the 2-log-unit cap: for c = 3 to 2.0; for c = 1.2 it stops at 1.0, since 2.0 is worse
+    (f = 0.49, 0.04, 0.64). Without it the method takes 0.5 and asks for the next gradient."""
+    f, fg, _ = quadratic([centre], [1.0])
+    xs, gs = [], []
+
+    def f_seen(x):
+        xs.append(float(x[0]))
+        return f(x)
+
+    def fg_seen(x, window):
+        gs.append(float(x[0]))
+        return fg(x, window)
+
+    on = problem(f_seen, fg_seen, 1, max_evals=30)
+    opt.run("gradient", on, 0, {**SETTINGS, "expand": True})
+    assert xs[:4] == pytest.approx([0.0] + tried) and gs[:2] == pytest.approx([0.0, second_gradient_at])
+    xs.clear(), gs.clear()
+    off = problem(f_seen, fg_seen, 1, max_evals=30)
+    opt.run("gradient", off, 0, SETTINGS)  # expand off: the default
+    assert xs[:2] == pytest.approx([0.0, 0.5]) and gs[:2] == pytest.approx([0.0, 0.5])
+
+
 def test_a_gradient_at_a_point_and_window_already_seen_is_reused():
     # the minimum lies on the box's bound: the method's last cycle returns to its point, where
     # every field is one it has computed already

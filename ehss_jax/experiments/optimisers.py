@@ -31,7 +31,10 @@ linearised loop (``tune._stabilising``). So:
    quasi-Newton step (the gains' scales differ by decades), capped at 2 log units;
 2. each step is tried at 1, 2 and 4 times its length (up to 2 log units), then
    backtracked (x0.3), on the true, full-horizon loss until it lowers it: a misleading
-   gradient costs forward passes, never progress. When no trial of the quasi-Newton step
+   gradient costs forward passes, never progress. With ``tune.expand``, a step whose trial
+   at 1x or longer lowers the loss is doubled while each doubling lowers it further (up to
+   2 log units; off by default, measured in benchmarks/RESULTS.md, session 19). When no
+   trial of the quasi-Newton step
    lowers it, the gradient's sign is tried the same way (``sign_step`` log units for every
    gain alike, ``tune.sign_step``): in a badly conditioned valley the quasi-Newton step
    moves only the gains with large derivatives, and its floor can run along gains whose
@@ -229,6 +232,7 @@ def gradient(p: Problem, rng, settings: dict):
     k = len(p.phi0)
     phi = p.clip(p.phi0)
     f = p.value(phi)
+    expand = bool(settings.get("expand", False))  # tune.expand: double a step that lowers the loss while it does
     grads = {}  # (phi bytes, window, field) -> gradient: a cycle that returns to a point reuses its fields
 
     def grad_at(phi, w, alt):
@@ -246,12 +250,25 @@ def gradient(p: Problem, rng, settings: dict):
         size = np.linalg.norm(d)
         if size > delta_max:
             d = d * (delta_max / size)
-        for t in _ray(np.linalg.norm(d), delta_min, delta_max):
+        size = np.linalg.norm(d)
+        for t in _ray(size, delta_min, delta_max):
             cand = p.clip(phi + t * d)
             if np.array_equal(cand, phi):
                 break  # pinned against the box in this direction
             fc = p.value(cand)
             if fc < f:
+                if expand and t >= 1.0:
+                    # the loss is smooth at large scale and rough at small (item 2): a step
+                    # that lowers it at full length is doubled while each doubling lowers it more
+                    t2 = 2.0 * t
+                    while t2 * size <= delta_max * (1 + 1e-9):
+                        c2 = p.clip(phi + t2 * d)
+                        if np.array_equal(c2, cand):
+                            break
+                        f2 = p.value(c2)
+                        if not f2 < fc:
+                            break
+                        cand, fc, t2 = c2, f2, 2.0 * t2
                 return cand, fc
         return None, None
 

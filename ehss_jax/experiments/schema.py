@@ -155,6 +155,8 @@ TUNE: dict[str, Key] = {
     "window_s": Key(float, 0.0, 1e4, lo_open=True, doc="shortest sensitivity window of method gradient [s]"),
     "sign_step": Key(float, 0.0, 2.0, doc="method gradient: the gradient's-sign step per gain tried when the "
                      "quasi-Newton step fails [log units]; 0: off"),
+    "expand": Key(bool, doc="method gradient: a step whose trial at 1x or longer lowers the loss is doubled "
+                  "while each doubling lowers it further (up to 2 log units)"),
     "stability": Key(bool, doc="method gradient: an unstable run's gradient is its linearised loop's stabilising direction"),
     "quantiser": Key(str, choices=("straight-through", "noise"), doc="method gradient: differentiate the position "
                      "quantiser straight through, or its additive-noise model (variance q^2/12)"),

@@ -108,6 +108,7 @@ class TuneConfig:
     max_evals: float | None = None
     window_s: float = 0.1
     sign_step: float = 0.1  # method gradient: the sign step per gain when the quasi-Newton step fails
+    expand: bool = False  # method gradient: a step that lowers the loss is doubled while that lowers it more
     stability: bool = True  # method gradient: stability-informed per-run gradients (make_runs)
     quantiser: str = "straight-through"  # method gradient: the quantiser's derivative ("noise": _smoothed)
     log_sensitivity_cap: float = 50.0  # method gradient: a run's derivative at most this times its value (_capped_gradient)
@@ -809,7 +810,8 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
         checkpoint_every_s=budget_s / 10 if budget_s else None,
         checkpoint_every_evals=max_evals / 10 if max_evals else None)
     settings = {"horizon_samples": n_steps, "window0_samples": max(1, round(cfg.window_s * spec.rate)),
-                "sign_step": cfg.sign_step, "steps": cfg.steps, "optax": make_optimizer(cfg)[0]}
+                "sign_step": cfg.sign_step, "expand": cfg.expand, "steps": cfg.steps,
+                "optax": make_optimizer(cfg)[0]}
     log(f"tune {cfg.controller} ({', '.join(cfg.gains)}) by {cfg.method}: {n_train} training and {n_val} "
         f"validation runs, start loss {start_train['loss']:.4g} (validation {start_val['loss']:.4g}); budget "
         + " / ".join(x for x in (f"{budget_s:g} s" if budget_s else "", f"{max_evals:g} evaluations"
