@@ -94,12 +94,12 @@ def test_expand_doubles_a_lowering_step_while_the_loss_keeps_falling(centre, tri
         return fg(x, window)
 
     on = problem(f_seen, fg_seen, 1, max_evals=30)
-    opt.run("gradient", on, 0, SETTINGS)  # expand on: the default
+    opt.run("gradient", on, 0, {**SETTINGS, "expand": True})
     assert xs[:4] == pytest.approx([0.0] + tried) and gs[:2] == pytest.approx([0.0, second_gradient_at])
     xs.clear()
     gs.clear()
     off = problem(f_seen, fg_seen, 1, max_evals=30)
-    opt.run("gradient", off, 0, {**SETTINGS, "expand": False})
+    opt.run("gradient", off, 0, SETTINGS)  # expand off: the default
     assert xs[:2] == pytest.approx([0.0, 0.5]) and gs[:2] == pytest.approx([0.0, 0.5])
 
 

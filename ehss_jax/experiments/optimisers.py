@@ -31,11 +31,15 @@ linearised loop (``tune._stabilising``). So:
    quasi-Newton step (the gains' scales differ by decades), capped at 2 log units;
 2. each step is tried at 1, 2 and 4 times its length (up to 2 log units), then
    backtracked (x0.3), on the true, full-horizon loss until it lowers it: a misleading
-   gradient costs forward passes, never progress. With ``tune.expand`` (the default), a
-   step whose trial at 1x or longer lowers the loss is doubled while each doubling lowers
-   it further, up to 2 log units: the loss is smooth at large scale, and a few long steps
-   set the result (benchmarks/RESULTS.md, sessions 19 and 20: better on tune_wfc's eight
-   seeds, robust_pid and robust_wfc). When no trial of the quasi-Newton step lowers it, the gradient's sign is tried the same way (``sign_step`` log units for every
+   gradient costs forward passes, never progress. With ``tune.expand`` (opt-in; the
+   shipped tune and robust specs set it), a step whose trial at 1x or longer lowers the
+   loss is doubled while each doubling lowers it further, up to 2 log units: the loss is
+   smooth at large scale, and a few long steps set the result (benchmarks/RESULTS.md,
+   sessions 19 and 20: better on tune_wfc's eight seeds, robust_pid and robust_wfc). Not
+   the default, because from a chattering start (gains 20x too high) a doubled sign step
+   led PID into a basin where 80 evaluations end at 17 times the loss reached without it,
+   with every loop still unstable (tests/test_tune.py, the chattering start). When no
+   trial of the quasi-Newton step lowers it, the gradient's sign is tried the same way (``sign_step`` log units for every
    gain alike, ``tune.sign_step``): in a badly conditioned valley the quasi-Newton step
    moves only the gains with large derivatives, and its floor can run along gains whose
    derivatives are a hundredth of theirs (w/FC's adaptation gains on tune_wfc,
@@ -232,7 +236,7 @@ def gradient(p: Problem, rng, settings: dict):
     k = len(p.phi0)
     phi = p.clip(p.phi0)
     f = p.value(phi)
-    expand = bool(settings.get("expand", True))  # tune.expand: double a step that lowers the loss while it does
+    expand = bool(settings.get("expand", False))  # tune.expand: double a step that lowers the loss while it does
     grads = {}  # (phi bytes, window, field) -> gradient: a cycle that returns to a point reuses its fields
 
     def grad_at(phi, w, alt):

@@ -108,7 +108,7 @@ class TuneConfig:
     max_evals: float | None = None
     window_s: float = 0.1
     sign_step: float = 0.1  # method gradient: the sign step per gain when the quasi-Newton step fails
-    expand: bool = True  # method gradient: a step that lowers the loss is doubled while that lowers it more
+    expand: bool = False  # method gradient: a step that lowers the loss is doubled while that lowers it more
     stability: bool = True  # method gradient: stability-informed per-run gradients (make_runs)
     quantiser: str = "straight-through"  # method gradient: the quantiser's derivative ("noise": _smoothed)
     log_sensitivity_cap: float = 50.0  # method gradient: a run's derivative at most this times its value (_capped_gradient)
