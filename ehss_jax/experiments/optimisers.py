@@ -39,11 +39,11 @@ linearised loop (``tune._stabilising``). So:
    the default, because from a chattering start (gains 20x too high) a doubled sign step
    led PID into a basin where 80 evaluations end at 17 times the loss reached without it,
    with every loop still unstable (tests/test_tune.py, the chattering start). When no
-   trial of the quasi-Newton step lowers it, the gradient's sign is tried the same way (``sign_step`` log units for every
-   gain alike, ``tune.sign_step``): in a badly conditioned valley the quasi-Newton step
-   moves only the gains with large derivatives, and its floor can run along gains whose
-   derivatives are a hundredth of theirs (w/FC's adaptation gains on tune_wfc,
-   benchmarks/RESULTS.md);
+   trial of the quasi-Newton step lowers it, the gradient's sign is tried the same way
+   (``sign_step`` log units for every gain alike, ``tune.sign_step``): in a badly
+   conditioned valley the quasi-Newton step moves only the gains with large derivatives,
+   and its floor can run along gains whose derivatives are a hundredth of theirs (w/FC's
+   adaptation gains on tune_wfc, benchmarks/RESULTS.md);
 3. two gradient fields, where the problem has a second one (``Problem.fg_alt``: tune's
    plain pathwise gradient beside its stability-informed one): when neither step of the
    field in use lowers the loss, the other field is tried from a fresh quasi-Newton start,
