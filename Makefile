@@ -17,11 +17,12 @@ install: $(STAMP)
 
 # Two workers (pytest-xdist), one test file each at a time: most of the suite's time is XLA
 # compiling, which is single-threaded, so the two cores compile side by side.
-# The checks marked slow (the longest end-to-end ones: killed and distributed sweeps, a whole
-# tuning run, second-order programs) are left to `make test-slow`, so that the suite of `make test`
-# stays under 6 minutes here in the machine's faster phases (232 to 348 s of pytest in sessions 15
-# to 17), not in its slower ones (604 to 719 s in sessions 18 and 19: issue 10 stays open on it);
-# .ci/run runs both, `make test-all` both in one session.
+# The checks marked slow (the longest end-to-end ones: killed, interrupted and distributed sweeps,
+# whole tuning runs and their reruns, second-order and reverse-mode programs, opt-in options'
+# own programs, the reference solver's self-check) are left to `make test-slow`, so that each
+# of the two stays under 6 minutes here: 290 s and 286 s of pytest on 2026-12-20 (make test
+# was 391 to 419 s that morning before eight checks moved there); .ci/run runs both, `make test-all`
+# both in one session.
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -n auto --dist loadfile -m "not slow"
 

@@ -284,7 +284,10 @@ def test_projection_keeps_estimates_in_bounds():
 
 # w/FC only: its law contains BSC's, its tuning specs take reverse mode, and reverse mode
 # through the PID loop is exercised by ehss worst's climb (tests/test_worst.py); forward-mode
-# gradients of every controller are checked against central differences in tests/test_tune.py
+# gradients of every controller are checked against central differences in tests/test_tune.py.
+# Slow (about 17 s, most of it compiling the reverse pass): make test keeps the forward-mode
+# gradients of PID and BSC (tests/test_tune.py), make test-slow w/FC's both ways.
+@pytest.mark.slow
 @pytest.mark.parametrize("ctrl", ["wfc"])
 def test_grad_of_rmse_wrt_gains_is_finite(ctrl):
     cfg = E.SimConfig(duration=0.6)

@@ -289,6 +289,7 @@ def test_cli_default_set_is_the_library_default():
     assert cli.IDENTIFY_DEFAULT == idm.DEFAULT_PARAMS
 
 
+@pytest.mark.slow  # a fit of its own from position alone: about 19 s
 def test_position_alone_identifies_the_hydraulics():
     """Without pressure sensors (no regression start, position residuals only) beta and m still
     come out, within their standard errors, from a wrong first guess."""

@@ -204,6 +204,7 @@ def test_reference_jacobian_matches_finite_differences(case):
         np.testing.assert_allclose(J, Jn, rtol=1e-5, atol=1e-6 * np.abs(Jn).max())
 
 
+@pytest.mark.slow  # a check of the reference itself, not of the engine: 2200 solver calls, about 12 s
 def test_reference_lsoda_agrees_with_radau():
     """The two stiff methods agree far below the 1 um bound (stiff bristle, first 1.1 s,
     which includes the first velocity reversal and stick phase at t = 1 s)."""

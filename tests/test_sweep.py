@@ -235,6 +235,7 @@ def test_sigkill_then_resume_gives_the_uninterrupted_rows(tmp_path):
     assert_same_rows(load(killed), load(clean))
 
 
+@pytest.mark.slow  # an ehss process interrupted (as the killed ones above): about 13 s
 def test_ctrl_c_finishes_the_chunk_and_exits_cleanly(tmp_path):
     spec = write_spec(tmp_path, chunk=8, text=SLOW_SPEC)
     out = tmp_path / "out"

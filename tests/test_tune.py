@@ -125,6 +125,7 @@ def test_quantiser_noise_model():
     assert s[2:] == bench[2:]
 
 
+@pytest.mark.slow  # three programs of the opt-in noise model (tune.quantiser = "noise"): about 19 s
 def test_noise_model_gradient_follows_the_quantised_loss():
     """With tune.quantiser = "noise" the gradient is the noise model's and the value the quantised
     loop's, what the forward pass gives (to rounding); that gradient matches central differences of
@@ -150,23 +151,31 @@ def test_noise_model_gradient_follows_the_quantised_loss():
     np.testing.assert_allclose(np.asarray(g), fd, rtol=0.02, atol=0.02 * np.abs(fd).max())
 
 
-def test_tuning_lowers_the_loss_and_is_reproducible(tmp_path):
-    """A CVaR over 8 runs: each gradient comes from the 5-run sub-batch of its tail and
-    overdriven runs (tail_gradient), charged 5/8 of a whole one."""
-    # validation_n = n: the held-out batch has the training batch's shape, so its loss is the same program
-    text = tune_text("pid", tune_extra='loss = "cvar"\nalpha = 0.5\nmax_evals = 40\nvalidation_n = 4\n'
+# validation_n = n: the held-out batch has the training batch's shape, so its loss is the same program
+CVAR_PID = tune_text("pid", tune_extra='loss = "cvar"\nalpha = 0.5\nmax_evals = 40\nvalidation_n = 4\n'
                                        '[tune.init]\nkp = 60.0\nki = 20.0\nkd = 0.05',
                      head_extra="[sampling]\nn = 4\n[params.plant]\n"
                                 "m = { dist = \"loguniform\", low = 30.0, high = 120.0 }",
                      sensors="bench", precision="float32")
-    spec, cfg = spec_and_cfg(text)
-    a = run_tune(spec, cfg, tmp_path / "a", log=lambda s: None)
+
+
+@pytest.fixture(scope="module")
+def cvar_pid_run(tmp_path_factory):
+    spec, cfg = spec_and_cfg(CVAR_PID)
+    out = tmp_path_factory.mktemp("cvar_pid")
+    return spec, cfg, run_tune(spec, cfg, out / "a", log=lambda s: None), out / "a"
+
+
+def test_tuning_lowers_the_loss(cvar_pid_run):
+    """A CVaR over 8 runs: each gradient comes from the 5-run sub-batch of its tail and
+    overdriven runs (tail_gradient), charged 5/8 of a whole one."""
+    spec, cfg, a, out = cvar_pid_run
     assert a["method"] == "gradient" and a["gradients"] >= 2
     assert a["gradient_rows"] == 5 and a["gradients_from_tail"] + a["gradients_whole_batch"] == a["gradients"]
     # each evaluation charged at its price: a forward pass 1, a gradient its nominal price
     # (1 + 3 tangents + 1 for the linearisation) or 5/8 of it from the tail; a gradient of the
     # pathwise field has no linearisation to pay for
-    hist = pd.read_parquet(tmp_path / "a" / "history.parquet")
+    hist = pd.read_parquet(out / "history.parquet")
     c = a["grad_cost_nominal"]
     assert c == 5.0
     price = {"forward": (1.0,), "gradient": (5 / 8 * c, c), "gradient_alt": (5 / 8 * (c - 1), c - 1)}
@@ -185,11 +194,19 @@ def test_tuning_lowers_the_loss_and_is_reproducible(tmp_path):
     assert hist["best_train_loss"].is_monotonic_decreasing
     assert hist["train_loss"].min() == pytest.approx(a["loss_after"], rel=1e-6)
     assert hist["val_loss"].notna().sum() >= 3
+
+
+@pytest.mark.slow  # a second tuning run, traced again: about 10 s
+def test_tuning_is_reproducible(cvar_pid_run, tmp_path):
+    spec, cfg, a, out = cvar_pid_run
     b = run_tune(spec, cfg, tmp_path / "b", log=lambda s: None)
     assert a["gains_after"] == b["gains_after"]  # same seed, same budget in evaluations: bit for bit
+    pd.testing.assert_frame_equal(pd.read_parquet(out / "history.parquet").drop(columns="wall_s"),
+                                  pd.read_parquet(tmp_path / "b" / "history.parquet").drop(columns="wall_s"))
 
 
-@pytest.mark.parametrize("method", ["adam", "nelder-mead", "cmaes", "random"])
+# Adam (its gradient program: about 15 s) is with the slow checks; method gradient is make test's (above)
+@pytest.mark.parametrize("method", [pytest.param("adam", marks=pytest.mark.slow), "nelder-mead", "cmaes", "random"])
 def test_every_method_runs_the_same_problem(tmp_path, method):
     """Each method: the same outputs, its budget kept, never worse than the start on training."""
     spec, cfg = spec_and_cfg(tune_text("bsc", tune_extra=f'method = "{method}"\nmax_evals = 15\nsteps = 3'))

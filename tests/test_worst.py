@@ -152,6 +152,7 @@ def test_dataset_starts_reproduce_its_rows_and_the_report_line(tmp_path):
 DIV = ONE.replace('name = "worst_one"', 'name = "worst_div"').replace("[params.plant]", "[params.plant]\nstroke = 0.031")
 
 
+@pytest.mark.slow  # the climb's programs compiled for 8 starts: about 30 s (make test keeps the CLI's climb)
 def test_a_climb_that_diverges_is_recorded_as_a_destabilising_plant(tmp_path):
     spec = parse_spec(DIV)
     summ = run_worst(spec, n_starts=8, steps=6, out_dir=tmp_path, quiet=True)[0]  # the fixture's shapes
@@ -210,6 +211,10 @@ def test_cli_prints_one_json_line_per_controller(capsys, tmp_path):
     assert [x["controller"] for x in lines] == ["pid"]
     assert {"found_worst_rmse_mm", "closed_loops_spent"} <= set(lines[0])
     assert (tmp_path / "o" / "summary.json").exists()
+    # one step of the climb, confirmed by the plain engine: never below where it started
+    found = pd.read_parquet(tmp_path / "o" / "found.parquet")
+    assert len(found) == 8 and (found["found_rmse_mm"] >= found["start_rmse_mm"] * (1 - 1e-12)).all()
+    assert lines[0]["found_worst_rmse_mm"] == pytest.approx(found["found_rmse_mm"].max(), rel=1e-12)
 
 
 @pytest.mark.slow  # uses the module's climb fixture (about 21 s to build)
