@@ -20,8 +20,9 @@ install: $(STAMP)
 # The checks marked slow (the longest end-to-end ones: killed, interrupted and distributed sweeps,
 # whole tuning runs and their reruns, second-order and reverse-mode programs, opt-in options'
 # own programs, the reference solver's self-check) are left to `make test-slow`, so that each
-# of the two stays under 6 minutes here: 290 s and 286 s of pytest on 2026-12-20 (make test
-# was 391 to 419 s that morning before eight checks moved there); .ci/run runs both, `make test-all`
+# of the two comes close to 6 minutes here: 290 s and 286 s of pytest on 2026-12-20, 363 s and
+# 404 s in a slower phase an hour and a half later (make test was 391 to 419 s that morning
+# before eight checks moved there; issue 10 stays open on it); .ci/run runs both, `make test-all`
 # both in one session.
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -n auto --dist loadfile -m "not slow"
