@@ -205,7 +205,7 @@ def test_cli_refuses_a_spec_without_a_box(capsys, tmp_path):
 def test_cli_prints_one_json_line_per_controller(capsys, tmp_path):
     spec = tmp_path / "one.toml"
     spec.write_text(ONE)
-    # the fixture's shapes (8 starts): its compiled programs serve this run from the cache
+    # the fixture's shapes (8 starts): where the slow checks run too, its compiled programs serve this run
     assert main(["worst", str(spec), "--starts", "8", "--steps", "1", "--out", str(tmp_path / "o"), "--quiet"]) == 0
     lines = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
     assert [x["controller"] for x in lines] == ["pid"]
