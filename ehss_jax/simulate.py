@@ -349,7 +349,7 @@ def run_blocks(controller, config, batch, sample_ids, scenario_ids, seed, block,
     placements = [jax.sharding.SingleDeviceSharding(d) for d in devices]
     # Cast on the host, as simulate's own cast would (numpy and XLA both round to nearest
     # even, so the rows are bit-identical): a float32 program fed float64 leaves compiles one
-    # convert fusion per leaf, about 45 of its 180 fusions and 8 % of its compile time.
+    # convert fusion per leaf (w/FC: 45 of its 225 fusions, 8 % of its compile time).
     dtype = dtype_of(config)
     batch = jax.tree_util.tree_map(lambda x: np.asarray(x, dtype), batch)
     host = (batch, sample_ids, scenario_ids)
