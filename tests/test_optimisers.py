@@ -228,3 +228,38 @@ def test_after_a_sign_step_rescues_a_field_the_other_field_is_asked():
     assert first_alt < 30
     _, off = runs[False]
     assert off.best_f > 0.4 and off.n_gradient_alt <= 1
+
+
+def test_batched_trials_take_the_sequential_path_and_charge_every_trial():
+    """tune.batch_trials: the line search's 1x, 2x and 4x trials in one batched pass. On a
+    deterministic loss the method visits the same points as without it (the batched values
+    are the loss's own), every point is charged once, and the batched calls are counted."""
+    centre, weights = [1.0, -2.0, 0.5], [1.0, 10.0, 0.1]
+    f, fg, calls = quadratic(centre, weights)
+    seq = problem(f, fg, 3, max_evals=2000)
+    why_seq = opt.run("gradient", seq, 0, {**SETTINGS, "expand": True})
+
+    f2, fg2, calls2 = quadratic(centre, weights)
+    batches = []
+
+    def f_many(phis):
+        assert len(phis) == opt.TRIALS
+        batches.append(len(phis))
+        return [float(np.sum(np.asarray(weights) * (x - np.asarray(centre)) ** 2)) for x in phis]
+
+    bat = problem(f2, fg2, 3, max_evals=2000, f_many=f_many)
+    why_bat = opt.run("gradient", bat, 0, {**SETTINGS, "expand": True})
+    assert batches, "no batched pass was made"
+    # every point the sequential run visited, the batched run visited too, in the same order
+    seen_seq = [h["phi"].tobytes() for h in seq.history]
+    seen_bat = [h["phi"].tobytes() for h in bat.history]
+    it = iter(seen_bat)
+    assert all(any(k == b for b in it) for k in seen_seq), "the sequential path is not a subsequence"
+    # each visited point charged exactly once, a gradient at its price
+    assert bat.evals == pytest.approx(bat.n_forward + 5.0 * bat.n_gradient)
+    assert bat.n_forward == len([h for h in bat.history if h["kind"] == "forward"])
+    assert len(set(k for k, h in zip(seen_bat, bat.history) if h["kind"] == "forward")) == bat.n_forward
+    # the batched passes replaced single calls: fewer of them, more points evaluated in all
+    assert calls2["f"] + len(batches) < calls["f"] and bat.n_forward >= seq.n_forward
+    assert why_seq == why_bat == "converged"
+    np.testing.assert_array_equal(bat.best_phi, seq.best_phi)

@@ -197,6 +197,29 @@ def test_tuning_lowers_the_loss(cvar_pid_run):
 
 
 @pytest.mark.slow  # a second tuning run, traced again: about 10 s
+@pytest.mark.slow  # an opt-in option's own program (the batched forward pass) and a whole tuning run
+def test_batched_trials_tune_plan_their_gradients_and_charge_each_point(cvar_pid_run, tmp_path):
+    """tune.batch_trials on the CVaR PID spec: batched passes are made, the loss falls as in the
+    plain run, a batched point plans its tail gradient like any other (no more whole-batch
+    gradients than the plain run), and each point is charged one evaluation."""
+    import copy
+
+    spec, cfg, a, _ = cvar_pid_run
+    cfg_b = copy.copy(cfg)
+    cfg_b.batch_trials = True
+    b = run_tune(spec, cfg_b, tmp_path / "b", log=lambda s: None)
+    assert b["batch_trials"] and not a["batch_trials"] and a["batched_forward_passes"] == 0
+    assert b["batched_forward_passes"] >= 1
+    assert b["loss_after"] < 0.5 * b["loss_before"] and b["validation_after"] < 0.5 * b["validation_before"]
+    assert b["gradients_whole_batch"] <= a["gradients_whole_batch"]
+    hist = pd.read_parquet(tmp_path / "b" / "history.parquet")
+    c = b["grad_cost_nominal"]
+    price = {"forward": (1.0,), "gradient": (5 / 8 * c, c), "gradient_alt": (5 / 8 * (c - 1), c - 1)}
+    for kind, e in zip(hist["kind"].to_numpy()[1:], np.diff(hist["evaluations"].to_numpy())):
+        assert any(e == pytest.approx(q) for q in price[kind]), (kind, e)
+    assert b["evaluations"] <= 40 and b["forward_passes"] == (hist["kind"] == "forward").sum()
+
+
 def test_tuning_is_reproducible(cvar_pid_run, tmp_path):
     spec, cfg, a, out = cvar_pid_run
     b = run_tune(spec, cfg, tmp_path / "b", log=lambda s: None)

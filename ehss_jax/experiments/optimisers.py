@@ -38,7 +38,12 @@ linearised loop (``tune._stabilising``). So:
    sessions 19 and 20: better on tune_wfc's eight seeds, robust_pid and robust_wfc). Not
    the default, because from a chattering start (gains 20x too high) a doubled sign step
    led PID into a basin where 80 evaluations end at 17 times the loss reached without it,
-   with every loop still unstable (tests/test_tune.py, the chattering start). When no
+   with every loop still unstable (tests/test_tune.py, the chattering start). With
+   ``tune.batch_trials`` (opt-in) the trials at 1, 2 and 4 times the step are evaluated
+   together in one batched forward pass (``Problem.prefetch``), each charged one
+   evaluation. It visits the points it would have visited (as long as the batched program
+   rounds as the single pass does), plus the trials it would not have needed; three copies
+   of tune_wfc's 70 runs take 1.9 times one copy's time (session 23). When no
    trial of the quasi-Newton step lowers it, the gradient's sign is tried the same way
    (``sign_step`` log units for every gain alike, ``tune.sign_step``): in a badly
    conditioned valley the quasi-Newton step moves only the gains with large derivatives,
@@ -89,6 +94,10 @@ class Exhausted(Exception):
     """The budget is spent."""
 
 
+#: points per batched forward pass (``Problem.f_many``): a line search's trials at 1, 2 and 4 times its step
+TRIALS = 3
+
+
 @dataclass
 class Problem:
     """A budgeted training loss over log gains.
@@ -123,8 +132,10 @@ class Problem:
     max_evals: float | None = None
     grad_cost_of: object = None  # (phi, alt) -> the price of the gradient there, where it varies (else grad_cost)
     fg_alt: object = None
+    f_many: object = None  # optional [phi] * TRIALS -> [loss]: one batched forward pass (prefetch)
     grad_cost_alt: float | None = None
     n_gradient_alt: int = 0
+    n_batched: int = 0  # batched forward passes made by prefetch (each holding 2 or 3 new points)
     starts: list = field(default_factory=list)  # further candidate starts (log gains) besides phi0
     on_checkpoint: object = None
     checkpoint_every_s: float | None = None
@@ -199,6 +210,44 @@ class Problem:
         self._recent[key] = v
         return v
 
+    def prefetch(self, phis):
+        """Evaluate the points of ``phis`` not evaluated lately in one call of ``f_many``, so that
+        the ``value`` calls that follow are free. Each new point is charged one evaluation and
+        recorded, in order, as if ``value`` had computed it; with no ``f_many``, or a budget
+        that cannot pay for every new point, nothing is done (``value`` computes them then).
+
+        Why: at tuning batch sizes XLA's CPU dispatch per fusion, not arithmetic, sets a
+        forward pass's time, so points evaluated together cost less each (three copies of
+        tune_wfc's 70 runs: 1.9 times one copy's time; benchmarks/RESULTS.md, session 23).
+        """
+        if self.f_many is None:
+            return
+        new, keys = [], set()
+        for phi in phis:
+            phi = self.clip(phi)
+            k = phi.tobytes()
+            if k in self._recent or k in keys or (
+                    self._start_value is not None and np.array_equal(phi, self._start_value[0])):
+                continue
+            new.append(phi)
+            keys.add(k)
+        if len(new) < 2:
+            return  # one point: value's own call is as cheap
+        try:
+            self._charge(float(len(new)))
+        except Exhausted:
+            return
+        pad = new + [new[-1]] * (TRIALS - len(new))
+        vals = self.f_many(np.stack(pad[:TRIALS]))
+        self.n_batched += 1
+        for phi, v in zip(new, vals):
+            self.evals += 1.0
+            self.n_forward += 1
+            v = self._seen(phi, float(v), "forward")
+            if len(self._recent) > 64:
+                self._recent.pop(next(iter(self._recent)))
+            self._recent[phi.tobytes()] = v
+
     def value_and_grad(self, phi, window=None, alt=False):
         """(loss, gradient) at ``phi``, of ``fg`` (of ``fg_alt`` with ``alt``); ``grad_cost``
         evaluations (``grad_cost_alt``; ``grad_cost_of(phi, alt)`` where given). Non-finite
@@ -255,6 +304,9 @@ def gradient(p: Problem, rng, settings: dict):
         if size > delta_max:
             d = d * (delta_max / size)
         size = np.linalg.norm(d)
+        if p.f_many is not None:  # tune.batch_trials: the likely trials (1x, 2x, 4x) in one pass
+            first = [t for t in _ray(size, delta_min, delta_max)][:TRIALS]
+            p.prefetch([phi + t * d for t in first if t >= 1.0])
         for t in _ray(size, delta_min, delta_max):
             cand = p.clip(phi + t * d)
             if np.array_equal(cand, phi):

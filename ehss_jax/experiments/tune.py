@@ -109,6 +109,7 @@ class TuneConfig:
     window_s: float = 0.1
     sign_step: float = 0.1  # method gradient: the sign step per gain when the quasi-Newton step fails
     expand: bool = False  # method gradient: a step that lowers the loss is doubled while that lowers it more
+    batch_trials: bool = False  # method gradient: the first trials of each line search in one batched forward pass
     stability: bool = True  # method gradient: stability-informed per-run gradients (make_runs)
     quantiser: str = "straight-through"  # method gradient: the quantiser's derivative ("noise": _smoothed)
     log_sensitivity_cap: float = 50.0  # method gradient: a run's derivative at most this times its value (_capped_gradient)
@@ -736,14 +737,33 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
     tail_stats = {"gradients_from_tail": 0, "gradients_whole_batch": 0}
     has_tail = gradient_based and progs[False]["sub"] is not None
 
+    def remember(phi, v, needed, tail_rows):
+        if len(seen) > 16:
+            seen.pop(next(iter(seen)))
+        seen[np.asarray(phi, float).tobytes()] = (float(v), np.asarray(needed), np.asarray(tail_rows))
+
     def f_train(phi):
         v, aux = fwd_train_c(jnp.asarray(phi, dtype), train)
         if has_tail:
-            if len(seen) > 16:
-                seen.pop(next(iter(seen)))
-            seen[np.asarray(phi, float).tobytes()] = (float(v), np.asarray(aux["rows"]["needed"]),
-                                                      np.asarray(aux["rows"]["tail"]))
+            remember(phi, v, aux["rows"]["needed"], aux["rows"]["tail"])
         return float(v)
+
+    f_many = None
+    if cfg.batch_trials and cfg.method == "gradient":
+        # the line search's likely trials in one pass (optimisers.Problem.prefetch): the same
+        # loss on TRIALS copies of the batch, one point each, compiled now like every program
+        t = time.perf_counter()
+        many_c = jax.jit(jax.vmap(f_loss, in_axes=(0, None))).lower(
+            jnp.zeros((optimisers.TRIALS, len(phi0)), dtype), train).compile()
+        compile_s += time.perf_counter() - t
+
+        def f_many(phis):
+            vs, aux = many_c(jnp.asarray(phis, dtype), train)
+            vs = np.asarray(vs)
+            if has_tail:
+                for i, phi in enumerate(phis):
+                    remember(phi, vs[i], aux["rows"]["needed"][i], aux["rows"]["tail"][i])
+            return [float(v) for v in vs]
 
     def plan(phi):
         hit = seen.get(np.asarray(phi, float).tobytes()) if has_tail else None
@@ -801,7 +821,7 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
     if cfg.method == "adam" and budget_s is None and max_evals is None:
         max_evals = cfg.steps * nominal_grad_cost(cfg) + 1
     problem = optimisers.Problem(
-        f=f_train, fg=field(False) if gradient_based else None, lo=lo, hi=hi, phi0=phi0,
+        f=f_train, fg=field(False) if gradient_based else None, lo=lo, hi=hi, phi0=phi0, f_many=f_many,
         fg_alt=field(True) if True in progs else None,
         grad_cost=nominal_grad_cost(cfg), grad_cost_alt=nominal_grad_cost(cfg, False), runs=n_train,
         grad_cost_of=grad_cost_of if has_tail else None,
@@ -845,7 +865,8 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
     summary = {
         "controller": cfg.controller, "spec": spec.name, "seed": spec.seed, "tuned": cfg.gains, "loss": cfg.loss,
         "method": cfg.method,
-        "mode": cfg.mode if gradient_based else None, "stopped": stopped,
+        "mode": cfg.mode if gradient_based else None, "stopped": stopped, "batch_trials": f_many is not None,
+        "batched_forward_passes": problem.n_batched,
         "budget_s": budget_s, "max_evals": max_evals,
         "loss_before": start_train["loss"], "loss_after": end_train["loss"],
         "validation_before": start_val["loss"], "validation_after": end_val, "best_step": best_step,
