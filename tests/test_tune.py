@@ -196,7 +196,6 @@ def test_tuning_lowers_the_loss(cvar_pid_run):
     assert hist["val_loss"].notna().sum() >= 3
 
 
-@pytest.mark.slow  # a second tuning run, traced again: about 10 s
 @pytest.mark.slow  # an opt-in option's own program (the batched forward pass) and a whole tuning run
 def test_batched_trials_tune_plan_their_gradients_and_charge_each_point(cvar_pid_run, tmp_path):
     """tune.batch_trials on the CVaR PID spec: batched passes are made, the loss falls as in the
@@ -220,6 +219,7 @@ def test_batched_trials_tune_plan_their_gradients_and_charge_each_point(cvar_pid
     assert b["evaluations"] <= 40 and b["forward_passes"] == (hist["kind"] == "forward").sum()
 
 
+@pytest.mark.slow  # a second tuning run, traced again: about 10 s
 def test_tuning_is_reproducible(cvar_pid_run, tmp_path):
     spec, cfg, a, out = cvar_pid_run
     b = run_tune(spec, cfg, tmp_path / "b", log=lambda s: None)
