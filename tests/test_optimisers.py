@@ -263,3 +263,27 @@ def test_batched_trials_take_the_sequential_path_and_charge_every_trial():
     assert calls2["f"] + len(batches) < calls["f"] and bat.n_forward >= seq.n_forward
     assert why_seq == why_bat == "converged"
     np.testing.assert_array_equal(bat.best_phi, seq.best_phi)
+
+
+def test_cmaes_population_in_batched_passes_takes_the_same_path():
+    """tune.batch_trials for CMA-ES: each population in passes of TRIALS points. On a
+    deterministic loss the search is the same as point by point (same seed), every point
+    charged once."""
+    centre, weights = [1.0, -2.0, 0.5], [1.0, 10.0, 0.1]
+    f, fg, calls = quadratic(centre, weights)
+    seq = problem(f, fg, 3, max_evals=120)
+    opt.run("cmaes", seq, 5, {})
+    f2, fg2, calls2 = quadratic(centre, weights)
+    passes = []
+
+    def f_many(phis):
+        passes.append(len(phis))
+        return [float(np.sum(np.asarray(weights) * (x - np.asarray(centre)) ** 2)) for x in phis]
+
+    bat = problem(f2, fg2, 3, max_evals=120, f_many=f_many)
+    opt.run("cmaes", bat, 5, {})
+    assert passes and set(passes) == {opt.TRIALS} and bat.n_batched == len(passes)
+    assert calls2["f"] < calls["f"]  # most points came from the batched passes
+    assert [h["phi"].tobytes() for h in bat.history] == [h["phi"].tobytes() for h in seq.history]
+    assert bat.evals == seq.evals == bat.n_forward
+    np.testing.assert_array_equal(bat.best_phi, seq.best_phi)

@@ -442,7 +442,8 @@ def nelder_mead(p: Problem, rng, settings: dict):
 
 
 def cmaes(p: Problem, rng, settings: dict):
-    """CMA-ES (``cma``), sigma0 0.5 in log units, bounded by the box, restarted when it stops."""
+    """CMA-ES (``cma``), sigma0 0.5 in log units, bounded by the box, restarted when it stops; with
+    ``Problem.f_many`` (``tune.batch_trials``) each population is evaluated in batched passes."""
     import cma
 
     x0 = p.clip(p.phi0)
@@ -452,6 +453,8 @@ def cmaes(p: Problem, rng, settings: dict):
                                                 "verbose": -9, "tolfun": 1e-9})
         while not es.stop():
             xs = es.ask()
+            for i in range(0, len(xs), TRIALS):  # tune.batch_trials: the population in batched passes
+                p.prefetch(xs[i:i + TRIALS])
             es.tell(xs, [p.value(x) for x in xs])
         x0, seed = p.best_phi.copy(), seed + 1
 

@@ -157,8 +157,8 @@ TUNE: dict[str, Key] = {
                      "quasi-Newton step fails [log units]; 0: off"),
     "expand": Key(bool, doc="method gradient: a step whose trial at 1x or longer lowers the loss is doubled "
                   "while each doubling lowers it further (up to 2 log units)"),
-    "batch_trials": Key(bool, doc="method gradient: the line search's first trials (1, 2 and 4 times the step) "
-                        "in one batched forward pass, each charged one evaluation"),
+    "batch_trials": Key(bool, doc="methods gradient and cmaes: the line search's first trials (1, 2 and 4 times "
+                        "the step), or CMA-ES's population, in batched forward passes, each point charged one evaluation"),
     "stability": Key(bool, doc="method gradient: an unstable run's gradient is its linearised loop's stabilising direction"),
     "quantiser": Key(str, choices=("straight-through", "noise"), doc="method gradient: differentiate the position "
                      "quantiser straight through, or its additive-noise model (variance q^2/12)"),

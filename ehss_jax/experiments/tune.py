@@ -109,7 +109,7 @@ class TuneConfig:
     window_s: float = 0.1
     sign_step: float = 0.1  # method gradient: the sign step per gain when the quasi-Newton step fails
     expand: bool = False  # method gradient: a step that lowers the loss is doubled while that lowers it more
-    batch_trials: bool = False  # method gradient: the first trials of each line search in one batched forward pass
+    batch_trials: bool = False  # gradient: each line search's first trials, cmaes: its population, in batched passes
     stability: bool = True  # method gradient: stability-informed per-run gradients (make_runs)
     quantiser: str = "straight-through"  # method gradient: the quantiser's derivative ("noise": _smoothed)
     log_sensitivity_cap: float = 50.0  # method gradient: a run's derivative at most this times its value (_capped_gradient)
@@ -749,7 +749,7 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
         return float(v)
 
     f_many = None
-    if cfg.batch_trials and cfg.method == "gradient":
+    if cfg.batch_trials and cfg.method in ("gradient", "cmaes"):
         # the line search's likely trials in one pass (optimisers.Problem.prefetch): the same
         # loss on TRIALS copies of the batch, one point each, compiled now like every program
         t = time.perf_counter()
