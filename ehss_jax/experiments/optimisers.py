@@ -205,10 +205,14 @@ class Problem:
         self.evals += 1.0
         self.n_forward += 1
         v = self._seen(phi, v, "forward")
+        self._remember(key, v)
+        return v
+
+    def _remember(self, key, v):
+        """Keep the loss of a lately evaluated point (bytes of phi), the oldest dropped past 64."""
         if len(self._recent) > 64:
             self._recent.pop(next(iter(self._recent)))
         self._recent[key] = v
-        return v
 
     def prefetch(self, phis):
         """Evaluate the points of ``phis`` not evaluated lately in one call of ``f_many``, so that
@@ -243,10 +247,7 @@ class Problem:
         for phi, v in zip(new, vals):
             self.evals += 1.0
             self.n_forward += 1
-            v = self._seen(phi, float(v), "forward")
-            if len(self._recent) > 64:
-                self._recent.pop(next(iter(self._recent)))
-            self._recent[phi.tobytes()] = v
+            self._remember(phi.tobytes(), self._seen(phi, float(v), "forward"))
 
     def value_and_grad(self, phi, window=None, alt=False):
         """(loss, gradient) at ``phi``, of ``fg`` (of ``fg_alt`` with ``alt``); ``grad_cost``

@@ -760,9 +760,10 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
         def f_many(phis):
             vs, aux = many_c(jnp.asarray(phis, dtype), train)
             vs = np.asarray(vs)
-            if has_tail:
+            if has_tail:  # one transfer per array, not one slice per point
+                needed, tails = np.asarray(aux["rows"]["needed"]), np.asarray(aux["rows"]["tail"])
                 for i, phi in enumerate(phis):
-                    remember(phi, vs[i], aux["rows"]["needed"][i], aux["rows"]["tail"][i])
+                    remember(phi, vs[i], needed[i], tails[i])
             return [float(v) for v in vs]
 
     def plan(phi):
