@@ -42,8 +42,9 @@ linearised loop (``tune._stabilising``). So:
    ``tune.batch_trials`` (opt-in) the trials at 1, 2 and 4 times the step are evaluated
    together in one batched forward pass (``Problem.prefetch``), each charged one
    evaluation. It visits the points it would have visited (as long as the batched program
-   rounds as the single pass does), plus the trials it would not have needed; three copies
-   of tune_wfc's 70 runs take 1.9 times one copy's time (session 23). When no
+   rounds as the single pass does), plus the trials it would not have needed; three points
+   on tune_wfc's 70 runs took 1.7 times one point's time in one run and 3.2 times in another
+   (``benchmarks/tune_batch.py``, session 23, a noisy machine). When no
    trial of the quasi-Newton step lowers it, the gradient's sign is tried the same way
    (``sign_step`` log units for every gain alike, ``tune.sign_step``): in a badly
    conditioned valley the quasi-Newton step moves only the gains with large derivatives,
@@ -221,8 +222,9 @@ class Problem:
         that cannot pay for every new point, nothing is done (``value`` computes them then).
 
         Why: at tuning batch sizes XLA's CPU dispatch per fusion, not arithmetic, sets a
-        forward pass's time, so points evaluated together cost less each (three copies of
-        tune_wfc's 70 runs: 1.9 times one copy's time; benchmarks/RESULTS.md, session 23).
+        forward pass's time, so points evaluated together can cost less each (three points on
+        tune_wfc's 70 runs: 1.7 to 3.2 times one point's time, ``benchmarks/tune_batch.py``;
+        benchmarks/RESULTS.md, session 23).
         """
         if self.f_many is None:
             return
