@@ -255,3 +255,30 @@ def test_sweep_conditioning_flag_adds_the_columns_and_the_summary_count(tmp_path
     df = pd.read_parquet(tmp_path / "c")
     assert {"rmse_spread_mm", "ill_conditioned"} <= set(df.columns)
     assert json.loads((tmp_path / "c" / "_dataset.json").read_text())["spec_hash"] != parse_spec(p.read_text()).hash
+
+
+def test_a_tuning_run_rechecks_its_count_at_the_tuned_gains():
+    """Tuning certifies its count at the start gains; the tuned design is checked again at that
+    count (tune._accuracy_after). At 3 substeps on this plant the gentle robust BSC design is
+    certified and the stiff nominal one is not (against 40 substeps: 0.58 and 2.97 um), and the
+    single-run path agrees on both verdicts."""
+    import dataclasses
+
+    from ehss_jax.experiments import tune as T
+    from ehss_jax.experiments.gains import shipped_gains
+
+    spec = accuracy.resolved(parse_spec(STIFF), 3)  # as if the start's check had chosen 3
+    stiff = spec.gains["bsc"]
+    gentle = stiff._replace(**shipped_gains("robust")["bsc"])
+    assert gentle != stiff
+    verdicts = {}
+    for name, g in (("gentle", gentle), ("stiff", stiff)):
+        rec = T._accuracy_after(spec, "bsc", g, check={})
+        assert rec["substeps_by_controller"] == {"bsc": 3} and "probes" not in rec
+        verdicts[name] = rec["certified"]
+        # independently: the plain single run of the same design at 3 against 40 substeps
+        with_g = dataclasses.replace(spec, gains={"bsc": g})
+        dev = 1e6 * np.max(np.abs(_y(with_g, 3) - _y(with_g, 40)))
+        assert (dev <= 1.0) == rec["certified"], (name, dev, rec["max_dev_um"])
+    assert verdicts == {"gentle": True, "stiff": False}
+    assert T._accuracy_after(spec, "bsc", stiff, check=None) is None  # an explicit count: no check

@@ -243,6 +243,22 @@ def test_every_method_runs_the_same_problem(tmp_path, method):
     assert json.loads((tmp_path / method / "summary.json").read_text())["validation_after"] == info["validation_after"]
 
 
+def test_an_auto_count_is_checked_again_at_the_tuned_gains(tmp_path):
+    """With substeps = "auto" the start's count is certified at the start gains; the summary also
+    carries the same probes' check at the tuned gains and that count (tests/test_accuracy.py
+    checks the verdicts themselves), and the log says which."""
+    text = tune_text("bsc", tune_extra='method = "nelder-mead"\nmax_evals = 10').replace("substeps = 5", 'substeps = "auto"')
+    spec, cfg = spec_and_cfg(text)
+    lines = []
+    info = run_tune(spec, cfg, tmp_path, log=lines.append)
+    after = info["accuracy_after"]
+    assert after["substeps_by_controller"] == {"bsc": info["substeps"]} == info["accuracy"]["substeps_by_controller"]
+    assert after["n_probes"] == info["accuracy"]["n_probes"] and after["tolerance_um"] == 1.0
+    assert info["gains_after"] != info["gains_before"]  # the check ran at other gains than the start's
+    assert [line for line in lines if line.startswith("accuracy check at the tuned gains: bsc at")]
+    assert json.loads((tmp_path / "summary.json").read_text())["accuracy_after"] == after
+
+
 def test_chatter_weight_charges_each_run_its_command_chatter():
     """With ``chatter_weight`` w a run's error is its RMSE plus w umax tanh(du_rms / umax), both computed
     here from the recorded trajectory (not from the engine's accumulators), and the CVaR ranks

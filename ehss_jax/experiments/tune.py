@@ -659,6 +659,33 @@ def _pathwise_fallback(cfg: TuneConfig) -> bool:
     return _stability_informed(cfg) and cfg.pathwise_fallback
 
 
+def _accuracy_after(spec: Spec, ctrl: str, gains, check: dict | None, log=None) -> dict | None:
+    """The accuracy check again, at the tuned gains and the run's substep count (auto only).
+
+    The count was certified on probes at the start gains, whose loops may oscillate where
+    the tuned ones are damped, or be softer than a tuned design that is stiffer; so the
+    tuned design's certificate is its own. Returns the check's record less its probes, or
+    None when the run's count was given (no check ran).
+    """
+    if check is None:
+        return None
+    import dataclasses
+
+    from . import accuracy
+
+    n = spec.substeps_for(ctrl)
+    tuned = dataclasses.replace(spec, gains={**spec.gains, ctrl: gains})
+    rec = accuracy.choose_substeps(tuned, candidates=(n,), max_substeps=n)
+    rec = {k: v for k, v in rec.items() if k != "probes"}
+    if log:
+        dev = rec["max_dev_um"][ctrl]
+        log(f"accuracy check at the tuned gains: {ctrl} at {n} substeps, largest deviation {dev:.3g} um "
+            + ("(certified)" if rec["certified"] else
+               f"above the {rec['tolerance_um']:g} um tolerance: the tuned design's losses are not certified "
+               "at this count (an explicit, larger substeps in the spec runs it finer)"))
+    return rec
+
+
 def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print, quiet: bool = False) -> dict:
     """Tune with ``cfg.method``, keep the best training incumbent, validate it on held-out plants;
     write gains.json, history.parquet and summary.json to ``out_dir``.
@@ -862,6 +889,7 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
         history.append({"step": i, "val_loss": math.nan, "n_diverged": math.nan, **row,
                         **{f"gain.{n}": float(np.exp(h["phi"][j])) for j, n in enumerate(cfg.gains)}})
     best_step = next((r["step"] for r in history if r["train_loss"] == problem.best_f), 0)
+    after = _accuracy_after(spec, cfg.controller, gains, check, log=None if quiet else log)
     spent_loops = problem.evals * n_train + n_val * (len(validations) + 1)
     summary = {
         "controller": cfg.controller, "spec": spec.name, "seed": spec.seed, "tuned": cfg.gains, "loss": cfg.loss,
@@ -890,6 +918,7 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
         "validations": [{k: v for k, v in r.items() if k != "phi"} for r in validations],
         "n_diverged_after": end_train["n_diverged"], "substeps": spec.run_substeps, **started,
         **({"accuracy": {k: v for k, v in check.items() if k != "probes"}} if check else {}),
+        **({"accuracy_after": after} if after else {}),
     }
     log(f"  {cfg.method} stopped ({stopped}) after {wall:.1f} s: training {summary['loss_after']:.4g}, "
         f"validation {end_val:.4g}")
