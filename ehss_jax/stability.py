@@ -113,10 +113,11 @@ def operating_points(controller: str, gains, params: Params, scenario: Scenario,
     return jax.lax.stop_gradient(Xs), k
 
 
-# The CPU eigensolver (LAPACK) hung, both host devices idle, when a stability-informed
-# gradient ran on two CPU devices at once, partitioned by GSPMD or as two programs dispatched
-# together (benchmarks/RESULTS.md, session 24). Tuning runs it on one device; a change that
-# spreads it over devices must rule this out first.
+# A stability-informed gradient, which calls the CPU eigensolver here, hung with both host
+# devices idle when it ran on two CPU devices at once, partitioned by GSPMD or as two programs
+# dispatched together; the pathwise gradient did not (benchmarks/RESULTS.md, session 24; the
+# cause is not pinned down). Tuning runs it on one device; a change that spreads it over
+# devices must rule this out first.
 @jax.custom_jvp
 def _log_radius(J):
     lam = jnp.linalg.eigvals(J)
