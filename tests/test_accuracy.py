@@ -273,7 +273,7 @@ def test_a_tuning_run_rechecks_its_count_at_the_tuned_gains():
     assert gentle != stiff
     verdicts = {}
     for name, g in (("gentle", gentle), ("stiff", stiff)):
-        rec = T._accuracy_after(spec, "bsc", g, check={})
+        rec = T._accuracy_after(spec, "bsc", g)
         assert rec["substeps_by_controller"] == {"bsc": 3} and "probes" not in rec
         verdicts[name] = rec["certified"]
         # independently: the plain single run of the same design at 3 against 40 substeps
@@ -281,4 +281,5 @@ def test_a_tuning_run_rechecks_its_count_at_the_tuned_gains():
         dev = 1e6 * np.max(np.abs(_y(with_g, 3) - _y(with_g, 40)))
         assert (dev <= 1.0) == rec["certified"], (name, dev, rec["max_dev_um"])
     assert verdicts == {"gentle": True, "stiff": False}
-    assert T._accuracy_after(spec, "bsc", stiff, check=None) is None  # an explicit count: no check
+    explicit = parse_spec(STIFF.replace('substeps = "auto"', "substeps = 3"))
+    assert T._accuracy_after(explicit, "bsc", stiff) is None  # an explicit count: no check

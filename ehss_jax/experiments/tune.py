@@ -659,15 +659,15 @@ def _pathwise_fallback(cfg: TuneConfig) -> bool:
     return _stability_informed(cfg) and cfg.pathwise_fallback
 
 
-def _accuracy_after(spec: Spec, ctrl: str, gains, check: dict | None, log=None) -> dict | None:
+def _accuracy_after(spec: Spec, ctrl: str, gains, log=None) -> dict | None:
     """The accuracy check again, at the tuned gains and the run's substep count (auto only).
 
-    The count was certified on probes at the start gains, whose loops may oscillate where
-    the tuned ones are damped, or be softer than a tuned design that is stiffer; so the
-    tuned design's certificate is its own. Returns the check's record less its probes, or
-    None when the run's count was given (no check ran).
+    ``spec`` is the resolved spec the run used. The count was certified on probes at the
+    start gains, whose loops may oscillate where the tuned ones are damped, or be softer
+    than a tuned design that is stiffer; so the tuned design's certificate is its own.
+    Returns the check's record less its probes, or None when the spec gave its count.
     """
-    if check is None:
+    if spec.substeps != "auto":
         return None
     import dataclasses
 
@@ -678,8 +678,9 @@ def _accuracy_after(spec: Spec, ctrl: str, gains, check: dict | None, log=None) 
     rec = accuracy.choose_substeps(tuned, candidates=(n,), max_substeps=n)
     rec = {k: v for k, v in rec.items() if k != "probes"}
     if log:
-        dev = rec["max_dev_um"][ctrl]
-        log(f"accuracy check at the tuned gains: {ctrl} at {n} substeps, largest deviation {dev:.3g} um "
+        dev = rec["max_dev_um"][ctrl]  # None: a probe's deviation is not finite
+        log(f"accuracy check at the tuned gains: {ctrl} at {n} substeps, largest deviation "
+            + (f"{dev:.3g} um " if dev is not None else "not finite ")
             + ("(certified)" if rec["certified"] else
                f"above the {rec['tolerance_um']:g} um tolerance: the tuned design's losses are not certified "
                "at this count (an explicit, larger substeps in the spec runs it finer)"))
@@ -889,7 +890,7 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
         history.append({"step": i, "val_loss": math.nan, "n_diverged": math.nan, **row,
                         **{f"gain.{n}": float(np.exp(h["phi"][j])) for j, n in enumerate(cfg.gains)}})
     best_step = next((r["step"] for r in history if r["train_loss"] == problem.best_f), 0)
-    after = _accuracy_after(spec, cfg.controller, gains, check, log=None if quiet else log)
+    after = _accuracy_after(spec, cfg.controller, gains, log=None if quiet else log)
     spent_loops = problem.evals * n_train + n_val * (len(validations) + 1)
     summary = {
         "controller": cfg.controller, "spec": spec.name, "seed": spec.seed, "tuned": cfg.gains, "loss": cfg.loss,
