@@ -319,15 +319,29 @@ def _accuracy_line(acc: dict) -> str:
     unstable = sum(acc["n_unstable"].values())
     probes = sum(acc["n_probes"].values())
     counts = substeps_text(acc)
+    held = {c: v for c, v in (acc.get("held_out") or {}).items() if v}
     if acc["certified"]:
-        verdict = "certified"
+        verdict = "certified on the probes" if held else "certified"
+        if held and acc.get("holdout_share") is not None:
+            verdict += f" and on the held-out rows (share beyond at most {100 * acc['holdout_share']:g} %)"
     else:
         failed = [c for c, ok in acc.get("certified_by_controller", {}).items() if not ok]
         verdict = (f"NOT certified{' for ' + ', '.join(failed) if failed else ''}: "
-                   f"no count up to {acc['substeps']} met it")
-    return (f"substeps auto: {counts} ({verdict}; largest position deviation from {acc['reference_factor']}x "
+                   f"no count up to {acc['substeps']} met it"
+                   + (f" on the probes and the held-out rows (share beyond at most {100 * acc['holdout_share']:g} %)"
+                      if held and acc.get("holdout_share") is not None else ""))
+    line = (f"substeps auto: {counts} ({verdict}; largest position deviation from {acc['reference_factor']}x "
             f"substeps {worst:.3g} um, tolerance {acc['tolerance_um']:g} um, {probes} probes, {ill} ill-conditioned "
             f"and {unstable} unstable left out, {acc['seconds']:.1f} s)")
+    if held:
+        # the probes decide; the held-out design rows say how far their verdict carries to the dataset
+        parts = [f"{c} {v['beyond_tolerance']}/{v['well_conditioned']}"
+                 + (f" (<= {100 * v['share_beyond_upper']:.2g} %, largest {v['max_dev_um']:.3g} um)"
+                    if v["share_beyond_upper"] is not None and v["beyond_tolerance"] else "")
+                 for c, v in held.items()]
+        line += (f"\nheld-out design rows beyond {acc['tolerance_um']:g} um at those counts (of the well-conditioned; "
+                 f"bound at {100 * next(iter(held.values()))['confidence']:g} % confidence): " + ", ".join(parts))
+    return line
 
 
 def cmd_search_gains(args) -> int:

@@ -172,6 +172,11 @@ def test_probes_cover_the_box_corners():
     ('substeps = "auto"\nsubsteps_max = 0', "substeps_max"),
     ("substeps = { bsc = 0 }", r"substeps\.bsc = 0 is out of range"),
     ("substeps = { pid = 2 }", "substeps: .*missing bsc; not in controllers: pid"),
+    ("substeps = 4\nholdout_share = 0.1", "holdout_share applies to substeps"),
+    ('substeps = "auto"\nholdout_share = 1.5', "holdout_share"),
+    ('substeps = "auto"\nholdout_rows = -1', "holdout_rows"),
+    # 0 of 20 rows beyond gives a 95 % bound of 0.139: a share of 0.1 cannot be shown on 20 rows
+    ('substeps = "auto"\nholdout_rows = 20\nholdout_share = 0.1', r"holdout_share = 0.1 cannot be shown on holdout_rows = 20.*0\.139"),
 ])
 def test_bad_substeps_settings_name_the_field(line, field):
     text = BOX.replace('substeps = "auto"\ntolerance_um = 0.5', line)
@@ -283,3 +288,93 @@ def test_a_tuning_run_rechecks_its_count_at_the_tuned_gains():
     assert verdicts == {"gentle": True, "stiff": False}
     explicit = parse_spec(STIFF.replace('substeps = "auto"', "substeps = 3"))
     assert T._accuracy_after(explicit, "bsc", stiff) is None  # an explicit count: no check
+
+
+# The Monte Carlo box's kind of plants (wide mass, oil, valve and friction ranges) over 3 s, where
+# PID's slow events make a few design rows converge slowly: the probes pass at 3 substeps and 2 of
+# the 31 held-out rows do not (measured, session 26).
+WIDE = """
+name = "wide"
+seed = 3
+precision = "float64"
+duration = 3.0
+settle = 0.2
+sensors = "clean"
+substeps = "auto"
+holdout_rows = 32
+controllers = ["pid"]
+scenarios = ["s30_050"]
+chunk_size = 4
+block = 4
+[sampling]
+design = "sobol"
+n = 48
+[params.plant]
+m = { dist = "loguniform", low = 20.0, high = 300.0 }
+beta = { dist = "loguniform", low = 2e8, high = 1.4e9 }
+Ct = { dist = "loguniform", low = 1e-14, high = 1e-11 }
+B = { dist = "uniform", low = 0.0, high = 1e4 }
+tau_v = { dist = "loguniform", low = 7.958e-4, high = 3.183e-3 }
+[params.friction]
+sigma0 = { dist = "loguniform", low = 1e4, high = 1e8 }
+Fc = { dist = "loguniform", low = 10.0, high = 300.0 }
+Fs_ratio = { dist = "uniform", low = 1.0, high = 2.0 }
+vs = { dist = "loguniform", low = 1e-3, high = 5e-2 }
+"""
+
+
+def test_share_upper_is_the_one_sided_clopper_pearson_bound():
+    """The bound p on a share from k of m is where P(X <= k | m, p) falls to 5 % (the binomial's own
+    CDF, not the beta quantile the code uses); with none beyond it is 1 - 0.05^(1/m)."""
+    from scipy.stats import binom
+
+    for k, m in [(0, 128), (2, 31), (26, 452), (30, 31)]:
+        p = accuracy.share_upper(k, m)
+        assert binom.cdf(k, m, p) == pytest.approx(0.05, rel=1e-6) and k / m < p < 1.0
+    assert accuracy.share_upper(0, 128) == pytest.approx(1.0 - 0.05 ** (1 / 128), rel=1e-9)
+    assert accuracy.share_upper(5, 5) == 1.0 and accuracy.share_upper(0, 0) is None
+
+
+def test_held_out_rows_are_design_rows_that_are_not_probes():
+    spec = parse_spec(WIDE)
+    probes = accuracy.probe_rows(spec)
+    held = accuracy.holdout_rows(spec, probes)["pid"]
+    ids, probed = held["variation_id"], set(probes["pid"][0]["variation_id"].tolist())
+    # 16 design rows and the template row of the corners are probes: 31 of the 48 rows are free
+    assert len(probed) == 17 and len(ids) == 31 == len(set(ids.tolist())) and not set(ids.tolist()) & probed
+    for j, v in enumerate(ids):  # each is the design's own row, quantiser and noise off
+        own = rows(spec, int(v), int(v) + 1)
+        assert held["plant.m"][j] == own["plant.m"][0] and held["friction.sigma0"][j] == own["friction.sigma0"][0]
+    assert not held["sensors.pos_quant"].any() and not held["sensors.pos_noise"].any()
+    assert accuracy.holdout_rows(spec, probes, n=0)["pid"] == {}
+    # a design whose rows are all probes leaves none to hold out
+    assert accuracy.holdout_rows(parse_spec(BOX), accuracy.probe_rows(parse_spec(BOX)))["bsc"] == {}
+
+
+@pytest.mark.slow  # two checks and 31 rows at three counts by the single-run path: about 40 s
+def test_held_out_rows_catch_what_the_probes_pass_and_holdout_share_raises_the_count():
+    spec = parse_spec(WIDE)
+    rec = accuracy.choose_substeps(spec)
+    n = rec["substeps_by_controller"]["pid"]
+    v = rec["held_out"]["pid"]
+    assert rec["certified"] and v["substeps"] == n and v["rows"] == 31 and v["beyond_tolerance"] >= 1
+    held = accuracy.holdout_rows(spec, accuracy.probe_rows(spec))["pid"]
+
+    def beyond(count):
+        """Held-out rows beyond 1 um of 8x the count, by the plain single run (not the check's batched path)."""
+        out = []
+        for vid in held["variation_id"]:
+            d = 1e6 * np.max(np.abs(_y(spec, count, row=int(vid)) - _y(spec, 8 * count, row=int(vid))))
+            out.append(d > spec.tolerance_um)
+        return int(np.sum(out))
+
+    # the record's count of rows beyond (no row of this clean, 3 s box is ill-conditioned or unstable)
+    assert v["ill_conditioned"] == 0 and v["unstable"] == 0 and beyond(n) == v["beyond_tolerance"]
+    # asked for a share of at most 15 %, the check goes on to a count whose held-out bound meets it
+    strict = parse_spec(WIDE.replace("holdout_rows = 32", "holdout_rows = 32\nholdout_share = 0.15"))
+    rec2 = accuracy.choose_substeps(strict)
+    n2 = rec2["substeps_by_controller"]["pid"]
+    v2 = rec2["held_out"]["pid"]
+    assert n2 > n and rec2["certified"] and v2["substeps"] == n2 and v2["share_beyond_upper"] <= 0.15
+    assert accuracy.share_upper(v["beyond_tolerance"], v["well_conditioned"]) > 0.15  # why n did not do
+    assert beyond(n2) == v2["beyond_tolerance"] < v["beyond_tolerance"]

@@ -46,6 +46,22 @@ What the check assumes, and how it guards against being fooled:
 * **Divergence.** A probe that diverges at 8n is an unstable plant (reported, left
   out); one that diverges at n only fails the candidate.
 
+* **Held-out design rows.** The probes decide the count; ``holdout_rows`` (128) further
+  design rows, none of them a probe, then test it, as a validation set tests a fit. Their
+  share beyond the tolerance (of the well-conditioned ones, with a one-sided 95 %
+  Clopper-Pearson bound) estimates the dataset's, which the probes cannot: on
+  sweeps/monte_carlo.toml 54 of the 126 probes, most corners among them, are
+  ill-conditioned and left out, and the counts the rest certify (PID 2, BSC 3) left 5.8 %
+  and 5.7 % of 452 and 474 held-out rows beyond 1 um, by up to 129 and 83 um (float32; in
+  float64, where fewer rows are ill-conditioned, 7.9 % of PID's at 2 substeps). Those rows
+  converge slowly (about first order: slow events such as stick-slip), so raising the count
+  for all rows buys little (PID at 8 substeps: 7 of 162 still beyond; benchmarks/RESULTS.md,
+  session 26). The share is recorded and printed; with ``holdout_share`` set, a count must
+  also bring the bound to at most that share, or the next count is tried. In float32 the
+  8n + 1 reference drifts from the 8n one by rounding, more at larger counts, so a larger
+  count leaves more rows out as ill-conditioned (PID: 60 of 512 at 2, 350 at 8): the share is
+  of the rows the check can judge.
+
 A probe set that no candidate up to ``CANDIDATES[-1]`` (or the spec's ``substeps_max``)
 satisfies gives that largest count with ``certified = False``; the sweep says so and
 records the deviation it measured there, so the dataset states its own accuracy.
@@ -70,6 +86,8 @@ PROBE_BLOCK = 32  # at most; fewer probes get the smallest power of two that hol
 N_RANDOM_CORNERS = 16
 N_DESIGN_ROWS = 16
 N_WORST = 8
+HOLDOUT_ROWS = 128  # held-out design rows per controller (the spec's holdout_rows)
+HOLDOUT_CONFIDENCE = 0.95
 REF_MARGIN = 0.25  # a reference certifies a tolerance only when its own spread is within this share of it
 
 # For the directed corners: the end of each parameter's range that makes the plant stiffer
@@ -181,6 +199,48 @@ def probe_rows(spec, worst: dict | None = None) -> dict[str, tuple[dict, list[st
     return out
 
 
+def holdout_rows(spec, probes: dict, n: int | None = None) -> dict[str, dict]:
+    """Per controller: the columns of up to n design rows that are not probes (quantiser and noise off).
+
+    The probes decide the count; these rows only test it, as a validation set tests a fit.
+    They are drawn from the spec's own design, so their share beyond the tolerance
+    estimates the share of the dataset's rows beyond it (what the probes cannot: on
+    sweeps/monte_carlo.toml most corners are ill-conditioned and left out, and the count
+    they certified left 6 % of PID's and BSC's design rows beyond 1 um; benchmarks/RESULTS.md,
+    session 26). An empty dict entry where every design row is a probe already.
+    """
+    n = spec.holdout_rows if n is None else n
+    rng = np.random.default_rng(spec.seed + 104729)
+    per = spec.rows_per_controller
+    samples = plant_samples(spec) if n > 0 else None
+    out = {}
+    for ci, ctrl in enumerate(spec.controllers):
+        probed = set(int(v) for v in probes[ctrl][0]["variation_id"])
+        free = np.array([j for j in range(per) if ci * per + j not in probed], dtype=np.int64)
+        if n <= 0 or free.size == 0:
+            out[ctrl] = {}
+            continue
+        pick = np.sort(rng.choice(free, size=min(n, free.size), replace=False))
+        c = rows(spec, ci * per + int(pick[0]), ci * per + int(pick[-1]) + 1, samples)
+        c = {k: np.asarray(v)[pick - pick[0]] for k, v in c.items()}
+        m = len(pick)
+        for k in ("sensors.pos_quant", "sensors.pos_noise", "sensors.p_noise"):
+            c[k] = np.zeros(m)
+        out[ctrl] = c
+    return out
+
+
+def share_upper(k: int, m: int, confidence: float = HOLDOUT_CONFIDENCE) -> float | None:
+    """One-sided Clopper-Pearson upper bound on a share from k of m (None for m = 0)."""
+    if m == 0:
+        return None
+    if k >= m:
+        return 1.0
+    from scipy.stats import beta
+
+    return float(beta.ppf(confidence, k + 1, m - k))
+
+
 def worst_rows(out_dir, spec, k: int = N_WORST) -> dict | None:
     """{controller: columns} of the dataset's k highest-RMSE rows per controller (None if no dataset)."""
     from pathlib import Path
@@ -240,10 +300,30 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
     """
     tol = spec.tolerance_um if tolerance_um is None else tolerance_um
     max_substeps = spec.substeps_max if max_substeps is None else max_substeps
+    share_max = spec.holdout_share
     devices = jax.local_devices() if devices is None else list(devices)
     t0 = time.perf_counter()
     probes = probe_rows(spec, worst)
+    held = holdout_rows(spec, probes)
     cache: dict = {}
+
+    def held_out_at(ctrl, n):
+        """The held-out rows' verdict on count n: well-conditioned rows beyond the tolerance."""
+        cols = held[ctrl]
+        if not cols:
+            return None
+        y_n, _ = _run(spec, ctrl, cols, n, devices)
+        y_ref, div_ref = _run(spec, ctrl, cols, REF_FACTOR * n, devices)
+        y_pert, _ = _run(spec, ctrl, cols, REF_FACTOR * n + 1, devices)
+        dev, spread = _max_dev_um(y_n, y_ref), _max_dev_um(y_ref, y_pert)
+        ill = ~div_ref & (spread > REF_MARGIN * tol)
+        use = ~div_ref & ~ill
+        k, m = int((dev[use] > tol).sum()), int(use.sum())
+        return {"substeps": int(n), "rows": int(len(dev)), "well_conditioned": m, "beyond_tolerance": k,
+                "share_beyond": k / m if m else None, "share_beyond_upper": share_upper(k, m),
+                "confidence": HOLDOUT_CONFIDENCE, "ill_conditioned": int(ill.sum()), "unstable": int(div_ref.sum()),
+                "max_dev_um": _json_float(dev[use].max()) if m else None,
+                "p99_dev_um": _json_float(np.percentile(dev[use], 99)) if m else None}
 
     def y_at(ctrl, n):
         if (ctrl, n) not in cache:
@@ -260,7 +340,7 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
         per = {c: tuple(n for n in v if n <= max_substeps) or (max_substeps,) for c, v in per.items()}
     # an ill-conditioned or unstable probe stays out once found so (see the module docstring)
     excluded = {c: np.zeros(len(probes[c][1]), bool) for c in spec.controllers}
-    report, chosen, certified, worst_dev = {}, {}, {}, {}
+    report, chosen, certified, worst_dev, verdict = {}, {}, {}, {}, {}
     for ctrl in spec.controllers:
         certified[ctrl] = False
         for n in per[ctrl]:
@@ -281,8 +361,21 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
                 log(f"accuracy check: {ctrl} at {n} substeps, largest deviation from {REF_FACTOR * n}: "
                     f"{worst_dev[ctrl]:.3g} um (tolerance {tol:g} um)")
             if not (use.any() and worst_dev[ctrl] > tol):
-                certified[ctrl] = True
-                break
+                # the probes pass: the held-out design rows test the count (and, with
+                # holdout_share, must pass too, or the next count is tried)
+                verdict[ctrl] = held_out_at(ctrl, n)
+                v = verdict[ctrl]
+                if log and v is not None:
+                    up = v["share_beyond_upper"]
+                    log(f"accuracy check: {ctrl} at {n} substeps on {v['rows']} held-out design rows: "
+                        f"{v['beyond_tolerance']} of {v['well_conditioned']} well-conditioned beyond {tol:g} um"
+                        + (f" (at most {100 * up:.3g} % at {100 * HOLDOUT_CONFIDENCE:g} % confidence; largest "
+                           f"{v['max_dev_um']:.3g} um)" if up is not None else "")
+                        + f", {v['ill_conditioned']} ill-conditioned")
+                if share_max is None or v is None or v["share_beyond_upper"] is None or \
+                        v["share_beyond_upper"] <= share_max:
+                    certified[ctrl] = True
+                    break
         for c in list(cache):  # this controller's runs are no longer needed
             if c[0] == ctrl:
                 del cache[c]
@@ -304,6 +397,8 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
         "n_probes": {c: len(probes[c][1]) for c in spec.controllers},
         "n_ill_conditioned": {c: int(report[c]["ill"].sum()) for c in spec.controllers},
         "n_unstable": {c: int(report[c]["unstable"].sum()) for c in spec.controllers},
+        "held_out": {c: verdict.get(c) for c in spec.controllers},
+        "holdout_share": share_max,
         "perturbation": f"{REF_FACTOR}n+1 substeps against {REF_FACTOR}n", "sensors": "quantiser and sensor noise off", "seconds": round(time.perf_counter() - t0, 2),
         "probes": probes_out,
     }

@@ -111,6 +111,10 @@ SPEC: dict[str, Key] = {
     "tolerance_um": Key(float, 0.0, 1e4, lo_open=True,
                         doc="substeps = \"auto\": largest position deviation from 8x the substeps [um]"),
     "substeps_max": Key(int, 1, 1000, doc="substeps = \"auto\": the largest count the check tries"),
+    "holdout_rows": Key(int, 0, 4096, doc="substeps = \"auto\": design rows per controller, not among the probes, "
+                        "on which the check tests the count it chose (0: none)"),
+    "holdout_share": Key(float, 0.0, 1.0, doc="substeps = \"auto\": the largest share of the held-out rows "
+                         "(its 95 % upper bound) allowed beyond tolerance_um; unset: the share is reported only"),
     "conditioning": Key(bool, doc="also run every row at one substep more: rmse_spread_mm and ill_conditioned "
                                   "columns (the sweep costs about twice as much)"),
     "record_every": Key(int, 0, doc="record a trajectory point every this many samples (0: none)"),

@@ -47,6 +47,8 @@ class Spec:
     substeps: int | str = 10
     tolerance_um: float = 1.0  # the accuracy check's bound on the position deviation [um]
     substeps_max: int | None = None  # the accuracy check tries no count above this
+    holdout_rows: int = 128  # held-out design rows per controller on which the check tests its count
+    holdout_share: float | None = None  # the largest share of them beyond the tolerance (None: reported only)
     conditioning: bool = False  # also run every row at one substep more and flag ill-conditioned rows
     # the count the rows run at once resolved (not part of the identity): one for every controller,
     # or {controller: count} (the accuracy check chooses each controller's own)
@@ -102,6 +104,10 @@ class Spec:
             "duration": self.duration, "settle": self.settle, "rate": self.rate, "substeps": self.substeps,
             **({"tolerance_um": self.tolerance_um, "substeps_max": self.substeps_max}
                if self.substeps == "auto" else {}),
+            # only where set: they can change the count only with holdout_share, and the
+            # datasets written before them keep their identity
+            **({"holdout_rows": self.holdout_rows, "holdout_share": self.holdout_share}
+               if self.substeps == "auto" and self.holdout_share is not None else {}),
             "record_every": self.record_every, **({"conditioning": True} if self.conditioning else {}),
             "sensors": self.sensors, "controllers": self.controllers, "block": self.block,
             "gains": {c: {k: float(v) for k, v in self.gains[c]._asdict().items()} for c in self.controllers},
@@ -365,16 +371,25 @@ def parse_spec(text: str, source: str = "spec", overrides: dict | None = None, b
         if k in values:
             setattr(spec, k, values[k])
     for k in ("seed", "precision", "duration", "settle", "rate", "rmse_spec_mm", "substeps", "block", "chunk_size",
-              "tolerance_um", "substeps_max", "conditioning"):
+              "tolerance_um", "substeps_max", "conditioning", "holdout_rows", "holdout_share"):
         if k in values:
             setattr(spec, k, values[k])
     if auto:
         spec.substeps = "auto"
     if by_controller is not None:
         spec.substeps = by_controller
-    for k in ("tolerance_um", "substeps_max"):
+    for k in ("tolerance_um", "substeps_max", "holdout_rows", "holdout_share"):
         if k in values and spec.substeps != "auto":
             raise SpecError(f"{k} applies to substeps = \"auto\" only (this spec sets substeps = {spec.substeps})")
+    if spec.holdout_share is not None:
+        # the bound is a one-sided 95 % one: with m rows, none beyond still allows 1 - 0.05^(1/m)
+        m = spec.holdout_rows
+        best = 1.0 - 0.05 ** (1.0 / m) if m > 0 else 1.0
+        if spec.holdout_share < best:
+            raise SpecError(f"holdout_share = {spec.holdout_share:g} cannot be shown on holdout_rows = {m}: with "
+                            f"none of them beyond the tolerance the 95 % bound is {best:.3g}; allowed holdout_share "
+                            f">= {best:.3g}, or more rows (about {math.ceil(3.0 / max(spec.holdout_share, 1e-9))} "
+                            "for this share)")
     if spec.settle >= spec.duration:
         raise SpecError(f"settle = {spec.settle:g} s must be shorter than duration = {spec.duration:g} s")
     n_steps = int(round(spec.duration * spec.rate))
