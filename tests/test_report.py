@@ -221,3 +221,21 @@ def test_sobol_section_for_a_saltelli_sweep(tmp_path):
     page.feed(html)
     st = [v for t, c, v in page.cells if t == "sobol_small_sal" and c.startswith("ST ")]
     assert len(st) == 2 * 3 and all(np.isfinite(st))
+
+
+def test_provenance_states_the_probes_and_the_held_out_share():
+    """A dataset's accuracy record becomes one provenance line: counts, the probes' verdict, and the
+    held-out rows' share beyond the tolerance with its bound (the figures of the record below)."""
+    from ehss_jax.experiments.accuracy import share_upper
+    from ehss_jax.report import _accuracy_text
+
+    acc = {"substeps": 3, "substeps_by_controller": {"pid": 2, "bsc": 3}, "tolerance_um": 1.0, "certified": True,
+           "reference_factor": 8, "max_dev_um": {"pid": 0.868, "bsc": 0.911}, "n_probes": {"pid": 42, "bsc": 42},
+           "n_ill_conditioned": {"pid": 20, "bsc": 10},
+           "held_out": {"pid": {"beyond_tolerance": 4, "well_conditioned": 115, "confidence": 0.95,
+                                "share_beyond_upper": share_upper(4, 115)}, "bsc": None}}
+    text = _accuracy_text(acc)
+    assert "substeps pid 2, bsc 3" in text and "certified on 84 probes" in text and "0.911 um" in text
+    assert "30 ill-conditioned" in text and "PID 4 of 115 (at most 7.8 % at 95 % confidence)" in text
+    assert "BSC" not in text.split("held-out")[1]  # no held-out rows for BSC: nothing said of them
+    assert "held-out" not in _accuracy_text({**acc, "held_out": {"pid": None, "bsc": None}})

@@ -482,6 +482,26 @@ def _identify_section(idents: list, out: Path) -> str:
     return "".join(parts)
 
 
+def _accuracy_text(acc: dict) -> str:
+    """The dataset's substep counts and what the accuracy check measured of them, in one line:
+    the probes' verdict, then the held-out design rows' share beyond the tolerance (what
+    tells how far the probes' verdict carries to the rows)."""
+    tol = acc.get("tolerance_um")
+    worst = max((v for v in (acc.get("max_dev_um") or {}).values() if v is not None), default=0.0)
+    text = (f"substeps {substeps_text(acc)}; {'certified' if acc.get('certified') else 'NOT certified'} on "
+            f"{sum((acc.get('n_probes') or {}).values())} probes (largest deviation {worst:.3g} um from "
+            f"{acc.get('reference_factor')}x the substeps, tolerance {tol:g} um, "
+            f"{sum((acc.get('n_ill_conditioned') or {}).values())} ill-conditioned left out)")
+    held = {c: v for c, v in (acc.get("held_out") or {}).items() if v}
+    if held:
+        text += "; held-out design rows beyond the tolerance: " + ", ".join(
+            f"{LABELS.get(c, c)} {v['beyond_tolerance']} of {v['well_conditioned']}"
+            + (f" (at most {100 * v['share_beyond_upper']:.2g} % at {100 * v['confidence']:g} % confidence)"
+               if v.get("share_beyond_upper") is not None else "")
+            for c, v in held.items())
+    return text
+
+
 def _provenance(sweeps: list, tunes: list) -> str:
     import jax
     import pyarrow.parquet as pq
@@ -503,6 +523,8 @@ def _provenance(sweeps: list, tunes: list) -> str:
                 "devices x processes": f"{meta.get('device_count')} x {meta.get('process_count')}",
                 "rows": f"{manifest.get('rows_present', '?')} of {ident['n_rows']}",
                 "last run": f"{last.get('finished', '?')}, {last.get('wall_s', '?')} s"}
+        if ident.get("accuracy"):
+            rows["integration accuracy"] = _accuracy_text(ident["accuracy"])
         parts.append(f"<h3>{_e(ident['name'])}</h3><table>" + "".join(
             f"<tr><th>{_e(k)}</th><td>{_e(v)}</td></tr>" for k, v in rows.items()) + "</table>"
             f"<details><summary>spec text</summary><pre>{_e(ident['spec'])}</pre></details>")
