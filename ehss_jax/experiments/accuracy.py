@@ -263,6 +263,12 @@ def worst_rows(out_dir, spec, k: int = N_WORST) -> dict | None:
 
 
 def _run(spec, ctrl, cols, n_sub, devices):
+    """(y trajectories, diverged) of probe rows at n_sub substeps."""
+    return _run_full(spec, ctrl, cols, n_sub, devices)[:2]
+
+
+def _run_full(spec, ctrl, cols, n_sub, devices):
+    """(y trajectories, diverged, RMSE [mm]) of probe rows at n_sub substeps."""
     dtype = np.float64 if spec.precision == "float64" else np.float32
     n = len(cols["variation_id"])
     per_device = -(-n // len(devices or jax.local_devices()))
@@ -281,7 +287,7 @@ def _run(spec, ctrl, cols, n_sub, devices):
     res = run_blocks(ctrl, cfg, batch, padded(cols["sample_id"]).astype(np.int32),
                      padded(cols["scenario_index"]).astype(np.int32), spec.seed, block, devices)
     y = np.asarray(res.trajectory[:n, :, _Y], dtype=np.float64)
-    return y, np.asarray(res.metrics.diverged[:n])
+    return y, np.asarray(res.metrics.diverged[:n]), np.asarray(res.metrics.rmse_mm[:n], dtype=np.float64)
 
 
 def _max_dev_um(a, b):
@@ -312,18 +318,23 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
         cols = held[ctrl]
         if not cols:
             return None
-        y_n, _ = _run(spec, ctrl, cols, n, devices)
-        y_ref, div_ref = _run(spec, ctrl, cols, REF_FACTOR * n, devices)
-        y_pert, _ = _run(spec, ctrl, cols, REF_FACTOR * n + 1, devices)
+        y_n, _, r_n = _run_full(spec, ctrl, cols, n, devices)
+        y_ref, div_ref, r_ref = _run_full(spec, ctrl, cols, REF_FACTOR * n, devices)
+        y_pert, _, _ = _run_full(spec, ctrl, cols, REF_FACTOR * n + 1, devices)
         dev, spread = _max_dev_um(y_n, y_ref), _max_dev_um(y_ref, y_pert)
         ill = ~div_ref & (spread > REF_MARGIN * tol)
         use = ~div_ref & ~ill
         k, m = int((dev[use] > tol).sum()), int(use.sum())
+        # the metric the dataset reports moves far less than the worst instant of the trace
+        # (session 26: rows 129 um off in position had RMSEs within 3e-5 of their 8n values)
+        d_rmse = np.abs(r_n - r_ref)[use]
         return {"substeps": int(n), "rows": int(len(dev)), "well_conditioned": m, "beyond_tolerance": k,
                 "share_beyond": k / m if m else None, "share_beyond_upper": share_upper(k, m),
                 "confidence": HOLDOUT_CONFIDENCE, "ill_conditioned": int(ill.sum()), "unstable": int(div_ref.sum()),
                 "max_dev_um": _json_float(dev[use].max()) if m else None,
-                "p99_dev_um": _json_float(np.percentile(dev[use], 99)) if m else None}
+                "p99_dev_um": _json_float(np.percentile(dev[use], 99)) if m else None,
+                "max_rmse_diff_um": _json_float(1e3 * d_rmse.max()) if m else None,
+                "max_rmse_rel_diff": _json_float((d_rmse / np.maximum(np.abs(r_ref[use]), 1e-12)).max()) if m else None}
 
     def y_at(ctrl, n):
         if (ctrl, n) not in cache:
@@ -371,7 +382,9 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
                         f"{v['beyond_tolerance']} of {v['well_conditioned']} well-conditioned beyond {tol:g} um"
                         + (f" (at most {100 * up:.3g} % at {100 * HOLDOUT_CONFIDENCE:g} % confidence; largest "
                            f"{v['max_dev_um']:.3g} um)" if up is not None else "")
-                        + f", {v['ill_conditioned']} ill-conditioned")
+                        + f", {v['ill_conditioned']} ill-conditioned"
+                        + (f"; their RMSEs within {v['max_rmse_diff_um']:.3g} um ({v['max_rmse_rel_diff']:.2g} relative) "
+                           f"of {REF_FACTOR}x the substeps" if v["max_rmse_diff_um"] is not None else ""))
                 if share_max is None or v is None or v["share_beyond_upper"] is None or \
                         v["share_beyond_upper"] <= share_max:
                     certified[ctrl] = True

@@ -498,6 +498,7 @@ def _accuracy_text(acc: dict) -> str:
             f"{LABELS.get(c, c)} {v['beyond_tolerance']} of {v['well_conditioned']}"
             + (f" (at most {100 * v['share_beyond_upper']:.2g} % at {100 * v['confidence']:g} % confidence)"
                if v.get("share_beyond_upper") is not None else "")
+            + (f", RMSE within {v['max_rmse_diff_um']:.2g} um" if v.get("max_rmse_diff_um") is not None else "")
             for c, v in held.items())
     return text
 
