@@ -681,7 +681,9 @@ def _accuracy_after(spec: Spec, ctrl: str, gains, log=None) -> dict | None:
         dev = rec["max_dev_um"][ctrl]  # None: a probe's deviation is not finite
         log(f"accuracy check at the tuned gains: {ctrl} at {n} substeps, largest deviation "
             + (f"{dev:.3g} um " if dev is not None else "not finite ")
-            + ("(certified)" if rec["certified"] else
+            + ("(certified on the probes" + (
+                f"; {v['beyond_tolerance']} of {v['well_conditioned']} held-out design rows beyond it)"
+                if (v := (rec.get("held_out") or {}).get(ctrl)) else ")") if rec["certified"] else
                f"above the {rec['tolerance_um']:g} um tolerance: the tuned design's losses are not certified "
                "at this count (an explicit, larger substeps in the spec runs it finer)"))
     return rec
