@@ -333,6 +333,11 @@ def _accuracy_line(acc: dict) -> str:
     line = (f"substeps auto: {counts} ({verdict}; largest position deviation from {acc['reference_factor']}x "
             f"substeps {worst:.3g} um, tolerance {acc['tolerance_um']:g} um, {probes} probes, {ill} ill-conditioned "
             f"and {unstable} unstable left out, {acc['seconds']:.1f} s)")
+    later = sum((acc.get("n_left_out_beyond") or {}).values())
+    if later:
+        far = max(v for v in acc["left_out_beyond_max_um"].values() if v is not None)
+        line += (f"\n{later} of the probes left out at a smaller count have agreeing references at the chosen "
+                 f"count and lie beyond {acc['tolerance_um']:g} um there (largest {far:.3g} um)")
     if held:
         # the probes decide; the held-out design rows say how far their verdict carries to the dataset
         parts = [f"{c} {v['beyond_tolerance']}/{v['well_conditioned']}"

@@ -370,6 +370,16 @@ def test_held_out_rows_catch_what_the_probes_pass_and_holdout_share_raises_the_c
 
     # the record's count of rows beyond (no row of this clean, 3 s box is ill-conditioned or unstable)
     assert v["ill_conditioned"] == 0 and v["unstable"] == 0 and beyond(n) == v["beyond_tolerance"]
+    # probes left out at a smaller count whose references agree at n, and lie beyond: reported
+    later = [q for q in rec["probes"] if q["left_out_beyond"]]
+    assert len(later) == rec["n_left_out_beyond"]["pid"] >= 1 and all(q["ill_conditioned"] for q in later)
+    assert any(q["probe"].startswith("design row ") for q in later)  # measured: design row 2 (13 um) and a corner
+    for q in later:
+        if q["probe"].startswith("design row "):  # a design row: the single-run path can check it
+            r = int(q["probe"].split()[2].rstrip(","))
+            ref = _y(spec, 8 * n, row=r)
+            assert 1e6 * np.max(np.abs(_y(spec, n, row=r) - ref)) > 1.0
+            assert 1e6 * np.max(np.abs(_y(spec, 8 * n + 1, row=r) - ref)) <= 0.25 * spec.tolerance_um
     # asked for a share of at most 15 %, the check goes on to a count whose held-out bound meets it
     strict = parse_spec(WIDE.replace("holdout_rows = 32", "holdout_rows = 32\nholdout_share = 0.15"))
     rec2 = accuracy.choose_substeps(strict)

@@ -366,7 +366,10 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
             use = ~unstable & ~ill
             excluded[ctrl] = ~use
             worst_dev[ctrl] = float(dev[use].max()) if use.any() else 0.0
-            report[ctrl] = {"dev_um": dev, "spread_um": spread, "unstable": unstable, "ill": ill}
+            # left out at a smaller count, yet with references that agree at this one: the sticky
+            # exclusion (module docstring) keeps them out, and they are reported, not judged
+            later = ill & ~(spread > REF_MARGIN * tol) & ~div_ref & (dev > tol)
+            report[ctrl] = {"dev_um": dev, "spread_um": spread, "unstable": unstable, "ill": ill, "later": later}
             chosen[ctrl] = n
             if log:
                 log(f"accuracy check: {ctrl} at {n} substeps, largest deviation from {REF_FACTOR * n}: "
@@ -376,6 +379,11 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
                 # holdout_share, must pass too, or the next count is tried)
                 verdict[ctrl] = held_out_at(ctrl, n)
                 v = verdict[ctrl]
+                if log and report[ctrl]["later"].any():
+                    lt = report[ctrl]["later"]
+                    log(f"accuracy check: {ctrl} at {n} substeps: {int(lt.sum())} probes left out as ill-conditioned "
+                        f"at a smaller count have agreeing references at this one and lie beyond {tol:g} um "
+                        f"(largest {float(dev[lt].max()):.3g} um); they stay out")
                 if log and v is not None:
                     up = v["share_beyond_upper"]
                     log(f"accuracy check: {ctrl} at {n} substeps on {v['rows']} held-out design rows: "
@@ -401,6 +409,7 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
                 "controller": ctrl, "probe": lab, "variation_id": int(cols["variation_id"][i]),
                 "dev_um": _json_float(r["dev_um"][i]), "perturbation_spread_um": _json_float(r["spread_um"][i]),
                 "ill_conditioned": bool(r["ill"][i]), "unstable": bool(r["unstable"][i]),
+                "left_out_beyond": bool(r["later"][i]),
             })
     return {
         "substeps": max(chosen.values()), "substeps_by_controller": chosen,
@@ -410,6 +419,10 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
         "n_probes": {c: len(probes[c][1]) for c in spec.controllers},
         "n_ill_conditioned": {c: int(report[c]["ill"].sum()) for c in spec.controllers},
         "n_unstable": {c: int(report[c]["unstable"].sum()) for c in spec.controllers},
+        # probes left out at a smaller count whose references agree at the chosen one, beyond the tolerance
+        "n_left_out_beyond": {c: int(report[c]["later"].sum()) for c in spec.controllers},
+        "left_out_beyond_max_um": {c: _json_float(report[c]["dev_um"][report[c]["later"]].max())
+                                   if report[c]["later"].any() else None for c in spec.controllers},
         "held_out": {c: verdict.get(c) for c in spec.controllers},
         "holdout_share": share_max,
         "perturbation": f"{REF_FACTOR}n+1 substeps against {REF_FACTOR}n", "sensors": "quantiser and sensor noise off", "seconds": round(time.perf_counter() - t0, 2),
