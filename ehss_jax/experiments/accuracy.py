@@ -42,13 +42,16 @@ What the check assumes, and how it guards against being fooled:
   deviation instead (a ratio test) was tried and let chaotic probes in whenever their
   spread happened to be small against a millimetre deviation. A sound test needs the
   convergence pattern over several counts (a well-conditioned probe's deviation falls as
-  n^-p, a chaotic one's does not).
+  n^-p, a chaotic one's does not). What the sticky exclusion costs is reported: the probes
+  left out at a smaller count whose references agree at the chosen one and which lie beyond
+  the tolerance there (``n_left_out_beyond``; on sweeps/monte_carlo.toml 4 of BSC's at 3
+  substeps, by up to 97 um).
 * **Divergence.** A probe that diverges at 8n is an unstable plant (reported, left
   out); one that diverges at n only fails the candidate.
 
-* **Held-out design rows.** The probes decide the count; ``holdout_rows`` (128) further
-  design rows, none of them a probe, then test it, as a validation set tests a fit. Their
-  share beyond the tolerance (of the well-conditioned ones, with a one-sided 95 %
+* **Held-out design rows.** The probes decide the count; ``holdout_rows`` (128 unless the
+  spec says otherwise) further design rows, none of them a probe, then test it, as a
+  validation set tests a fit. Their share beyond the tolerance (of the well-conditioned ones, with a one-sided 95 %
   Clopper-Pearson bound) estimates the dataset's, which the probes cannot: on
   sweeps/monte_carlo.toml 54 of the 126 probes, most corners among them, are
   ill-conditioned and left out, and the counts the rest certify (PID 2, BSC 3) left 5.8 %
@@ -86,7 +89,6 @@ PROBE_BLOCK = 32  # at most; fewer probes get the smallest power of two that hol
 N_RANDOM_CORNERS = 16
 N_DESIGN_ROWS = 16
 N_WORST = 8
-HOLDOUT_ROWS = 128  # held-out design rows per controller (the spec's holdout_rows)
 HOLDOUT_CONFIDENCE = 0.95
 REF_MARGIN = 0.25  # a reference certifies a tolerance only when its own spread is within this share of it
 
