@@ -347,6 +347,13 @@ def test_held_out_rows_are_design_rows_that_are_not_probes():
         assert held["plant.m"][j] == own["plant.m"][0] and held["friction.sigma0"][j] == own["friction.sigma0"][0]
     assert not held["sensors.pos_quant"].any() and not held["sensors.pos_noise"].any()
     assert accuracy.holdout_rows(spec, probes, n=0)["pid"] == {}
+    # a rerun's probes add the dataset's worst rows: those leave the sample, no other row does
+    small = accuracy.holdout_rows(spec, probes, n=12)["pid"]["variation_id"]
+    gone = [int(v) for v in small[:3]]
+    worst = {"pid": {k: np.concatenate([rows(spec, r, r + 1)[k] for r in gone]) for k in rows(spec, 0, 1)}}
+    again = accuracy.holdout_rows(spec, accuracy.probe_rows(spec, worst), n=12)["pid"]["variation_id"]
+    assert set(small.tolist()) - set(gone) <= set(again.tolist()) and not set(gone) & set(again.tolist())
+    assert len(again) == 12
     # a design whose rows are all probes leaves none to hold out
     assert accuracy.holdout_rows(parse_spec(BOX), accuracy.probe_rows(parse_spec(BOX)))["bsc"] == {}
 

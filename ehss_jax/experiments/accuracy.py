@@ -212,17 +212,18 @@ def holdout_rows(spec, probes: dict, n: int | None = None) -> dict[str, dict]:
     session 26). An empty dict entry where every design row is a probe already.
     """
     n = spec.holdout_rows if n is None else n
-    rng = np.random.default_rng(spec.seed + 104729)
     per = spec.rows_per_controller
     samples = plant_samples(spec) if n > 0 else None
     out = {}
     for ci, ctrl in enumerate(spec.controllers):
         probed = set(int(v) for v in probes[ctrl][0]["variation_id"])
-        free = np.array([j for j in range(per) if ci * per + j not in probed], dtype=np.int64)
-        if n <= 0 or free.size == 0:
+        # one fixed order of the design's rows, the probes skipped: a rerun whose probes add the
+        # dataset's worst rows drops those from the sample and redraws nothing else
+        order = np.random.default_rng([spec.seed, 104729, ci]).permutation(per)
+        pick = np.sort(np.array([j for j in order if ci * per + j not in probed][:max(n, 0)], dtype=np.int64))
+        if pick.size == 0:
             out[ctrl] = {}
             continue
-        pick = np.sort(rng.choice(free, size=min(n, free.size), replace=False))
         c = rows(spec, ci * per + int(pick[0]), ci * per + int(pick[-1]) + 1, samples)
         c = {k: np.asarray(v)[pick - pick[0]] for k, v in c.items()}
         m = len(pick)
