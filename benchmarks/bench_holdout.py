@@ -30,7 +30,6 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-QUIET = ("sensors.pos_quant", "sensors.pos_noise", "sensors.p_noise")
 
 
 def main(argv=None):
@@ -76,23 +75,18 @@ def main(argv=None):
             continue
         every = rows(spec, ci * per, (ci + 1) * per, samples)
         bench = {k: np.asarray(v)[pick] for k, v in every.items()}
-        clean = {**bench, **{k: np.zeros(len(pick)) for k in QUIET}}
+        clean = accuracy.quiet(bench)
         for n in counts[ctrl]:
             t0 = time.perf_counter()
-            y_n, _, r_n = accuracy._run_full(spec, ctrl, clean, n, None)
-            y_r, div, r_r = accuracy._run_full(spec, ctrl, clean, 8 * n, None)
-            y_p, _, _ = accuracy._run_full(spec, ctrl, clean, 8 * n + 1, None)
-            dev, spread = accuracy._max_dev_um(y_n, y_r), accuracy._max_dev_um(y_r, y_p)
-            use = ~div & ~(spread > accuracy.REF_MARGIN * tol)
-            k, m = int((dev[use] > tol).sum()), int(use.sum())
-            up = accuracy.share_upper(k, m)
+            v = accuracy.held_out_verdict(spec, ctrl, clean, n, tol)  # the check's own judgement
+            k, m, up = v["beyond_tolerance"], v["well_conditioned"], v["share_beyond_upper"]
             b_n = accuracy._run_full(spec, ctrl, bench, n, None)[2]
             b_r = accuracy._run_full(spec, ctrl, bench, 8 * n, None)[2]
             rel = np.abs(b_n - b_r) / np.maximum(np.abs(b_r), 1e-12)
             rel = rel[np.isfinite(rel)]
             print(f"| {ctrl} | {n} | {len(pick) - m} of {len(pick)} | {k} of {m} ({100 * k / max(m, 1):.2g} %) | "
-                  f"{'-' if up is None else f'{100 * up:.2g} %'} | {dev[use].max():.3g} | "
-                  f"{np.percentile(dev[use], 99):.3g} | {1e3 * np.abs(r_n - r_r)[use].max():.3g} | "
+                  f"{'-' if up is None else f'{100 * up:.2g} %'} | {v['max_dev_um']:.3g} | "
+                  f"{v['p99_dev_um']:.3g} | {v['max_rmse_diff_um']:.3g} | "
                   f"{np.median(rel):.2g} | {np.percentile(rel, 99):.2g} | {time.perf_counter() - t0:.0f} |",
                   flush=True)
 

@@ -192,13 +192,18 @@ def probe_rows(spec, worst: dict | None = None) -> dict[str, tuple[dict, list[st
         if RATIO_FIELD in cols:  # Fs follows Fc and the ratio wherever the ratio is set
             ratio = cols[RATIO_FIELD]
             cols["friction.Fs"] = np.where(np.isnan(ratio), cols["friction.Fs"], cols["friction.Fc"] * ratio)
-        # integration error, not noise: quantiser and sensor noise off (see the module docstring)
-        n = len(labels)
-        cols["sensors.pos_quant"] = np.zeros(n)
-        cols["sensors.pos_noise"] = np.zeros(n)
-        cols["sensors.p_noise"] = np.zeros(n)
-        out[ctrl] = (cols, labels)
+        out[ctrl] = (quiet(cols), labels)
     return out
+
+
+QUIET_SENSORS = ("sensors.pos_quant", "sensors.pos_noise", "sensors.p_noise")
+
+
+def quiet(cols: dict) -> dict:
+    """Rows' columns with the position quantiser and the sensor noise off: the check measures
+    integration error, not noise (see the module docstring)."""
+    n = len(cols["variation_id"])
+    return {**cols, **{k: np.zeros(n) for k in QUIET_SENSORS}}
 
 
 def holdout_rows(spec, probes: dict, n: int | None = None) -> dict[str, dict]:
@@ -225,11 +230,7 @@ def holdout_rows(spec, probes: dict, n: int | None = None) -> dict[str, dict]:
             out[ctrl] = {}
             continue
         c = rows(spec, ci * per + int(pick[0]), ci * per + int(pick[-1]) + 1, samples)
-        c = {k: np.asarray(v)[pick - pick[0]] for k, v in c.items()}
-        m = len(pick)
-        for k in ("sensors.pos_quant", "sensors.pos_noise", "sensors.p_noise"):
-            c[k] = np.zeros(m)
-        out[ctrl] = c
+        out[ctrl] = quiet({k: np.asarray(v)[pick - pick[0]] for k, v in c.items()})
     return out
 
 
@@ -299,6 +300,30 @@ def _max_dev_um(a, b):
     return 1e6 * d.max(axis=1)
 
 
+def held_out_verdict(spec, ctrl, cols, n, tol, devices=None) -> dict:
+    """Rows (quiet columns) judged at count n as a probe is, without the probes' history: left out
+    when their 8n and 8n + 1 references differ by more than ``REF_MARGIN * tol`` or diverge,
+    beyond the tolerance when n is more than ``tol`` from 8n. The JSON-able ``held_out`` record."""
+    devices = jax.local_devices() if devices is None else list(devices)
+    y_n, _, r_n = _run_full(spec, ctrl, cols, n, devices)
+    y_ref, div_ref, r_ref = _run_full(spec, ctrl, cols, REF_FACTOR * n, devices)
+    y_pert, _, _ = _run_full(spec, ctrl, cols, REF_FACTOR * n + 1, devices)
+    dev, spread = _max_dev_um(y_n, y_ref), _max_dev_um(y_ref, y_pert)
+    ill = ~div_ref & (spread > REF_MARGIN * tol)
+    use = ~div_ref & ~ill
+    k, m = int((dev[use] > tol).sum()), int(use.sum())
+    # the metric the dataset reports moves far less than the worst instant of the trace
+    # (session 26: rows 129 um off in position had RMSEs within 3e-5 of their 8n values)
+    d_rmse = np.abs(r_n - r_ref)[use]
+    return {"substeps": int(n), "rows": int(len(dev)), "well_conditioned": m, "beyond_tolerance": k,
+            "share_beyond": k / m if m else None, "share_beyond_upper": share_upper(k, m),
+            "confidence": HOLDOUT_CONFIDENCE, "ill_conditioned": int(ill.sum()), "unstable": int(div_ref.sum()),
+            "max_dev_um": _json_float(dev[use].max()) if m else None,
+            "p99_dev_um": _json_float(np.percentile(dev[use], 99)) if m else None,
+            "max_rmse_diff_um": _json_float(1e3 * d_rmse.max()) if m else None,
+            "max_rmse_rel_diff": _json_float((d_rmse / np.maximum(np.abs(r_ref[use]), 1e-12)).max()) if m else None}
+
+
 def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None = None, devices=None,
                     log=None, candidates=CANDIDATES, max_substeps: int | None = None) -> dict:
     """Run the accuracy check; returns a JSON-able record with the chosen ``substeps``.
@@ -317,27 +342,7 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
     cache: dict = {}
 
     def held_out_at(ctrl, n):
-        """The held-out rows' verdict on count n: well-conditioned rows beyond the tolerance."""
-        cols = held[ctrl]
-        if not cols:
-            return None
-        y_n, _, r_n = _run_full(spec, ctrl, cols, n, devices)
-        y_ref, div_ref, r_ref = _run_full(spec, ctrl, cols, REF_FACTOR * n, devices)
-        y_pert, _, _ = _run_full(spec, ctrl, cols, REF_FACTOR * n + 1, devices)
-        dev, spread = _max_dev_um(y_n, y_ref), _max_dev_um(y_ref, y_pert)
-        ill = ~div_ref & (spread > REF_MARGIN * tol)
-        use = ~div_ref & ~ill
-        k, m = int((dev[use] > tol).sum()), int(use.sum())
-        # the metric the dataset reports moves far less than the worst instant of the trace
-        # (session 26: rows 129 um off in position had RMSEs within 3e-5 of their 8n values)
-        d_rmse = np.abs(r_n - r_ref)[use]
-        return {"substeps": int(n), "rows": int(len(dev)), "well_conditioned": m, "beyond_tolerance": k,
-                "share_beyond": k / m if m else None, "share_beyond_upper": share_upper(k, m),
-                "confidence": HOLDOUT_CONFIDENCE, "ill_conditioned": int(ill.sum()), "unstable": int(div_ref.sum()),
-                "max_dev_um": _json_float(dev[use].max()) if m else None,
-                "p99_dev_um": _json_float(np.percentile(dev[use], 99)) if m else None,
-                "max_rmse_diff_um": _json_float(1e3 * d_rmse.max()) if m else None,
-                "max_rmse_rel_diff": _json_float((d_rmse / np.maximum(np.abs(r_ref[use]), 1e-12)).max()) if m else None}
+        return held_out_verdict(spec, ctrl, held[ctrl], n, tol, devices) if held[ctrl] else None
 
     def y_at(ctrl, n):
         if (ctrl, n) not in cache:
