@@ -5,7 +5,7 @@ Importing ehss_jax changes no process state. The ``ehss`` command calls
 ``ehss_jax.configure_cpu()`` before JAX starts its backends (before the first
 computation), or sets ``XLA_FLAGS`` to the same flags themselves.
 
-Two XLA settings, each measured in ``benchmarks/RESULTS.md``, and each only added when
+Three XLA settings, each measured in ``benchmarks/RESULTS.md``, and each only added when
 the user has not set it in ``XLA_FLAGS`` and ``EHSS_JAX_PLATFORM_DEFAULTS`` is not "0":
 
 * one host device per CPU core (``--xla_force_host_platform_device_count``). XLA splits
@@ -15,6 +15,18 @@ the user has not set it in ``XLA_FLAGS`` and ``EHSS_JAX_PLATFORM_DEFAULTS`` is n
   engine places blocks round-robin on the local devices): 2.0x on 2 cores (plant loop).
 * 512-bit vectors where the CPU has AVX-512 (``--xla_cpu_prefer_vector_width=512``;
   XLA's default is 256): 1.6x on the plant loop, 1.3x on the closed loop.
+* each time loop compiled as one function (XLA's CPU backend option
+  ``xla_cpu_small_while_loop_byte_threshold``, through ``--xla_backend_extra_options``).
+  XLA runs a loop body as a sequence of separately dispatched fusions, at a fixed cost of
+  about half a microsecond each; a loop whose body touches fewer bytes than the threshold
+  (XLA's default: 1 KiB) is instead emitted as one function, with no dispatch inside. A
+  closed-loop sample has about 40 fusions plus 30 per substep, so a tuning batch of 70 runs
+  spent most of its forward pass on dispatch (benchmarks/RESULTS.md, session 23). With
+  ``SMALL_LOOP_BYTES``, every closed-loop program of this package is one function: a tuning
+  batch's forward pass ran about 2x faster, a 2560-row sweep block 6 % faster (session 27).
+  The hoisted function runs on one thread, which is what one device per core wants anyway.
+  XLA compiles the hoisted loop through another emitter, so results round differently in
+  their last bits (through the bench sensors' quantiser, RMSEs move by about 1e-5 relative).
 
 Once JAX's backends exist these flags are read no more, so a call after the first JAX
 computation has no effect (it says so by returning the flags with ``active=False``).
@@ -50,6 +62,8 @@ def _backends_started() -> bool:
 
 ADDED: list[str] = []
 
+SMALL_LOOP_BYTES = 100_000_000  # above a 2560-row float32 block's closed-loop body (between 1e6 and 1e7 bytes)
+
 
 def configure_cpu() -> list[str]:
     """Add the throughput flags to ``XLA_FLAGS`` for this process; returns the flags added.
@@ -70,6 +84,8 @@ def configure_cpu() -> list[str]:
             added.append(f"--xla_force_host_platform_device_count={n}")
     if "xla_cpu_prefer_vector_width" not in flags and _has_avx512():
         added.append("--xla_cpu_prefer_vector_width=512")
+    if "xla_backend_extra_options" not in flags:
+        added.append(f"--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold={SMALL_LOOP_BYTES}")
     if added:
         if _backends_started():
             raise RuntimeError("ehss_jax.configure_cpu() must run before the first JAX computation: "

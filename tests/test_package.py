@@ -103,3 +103,23 @@ def test_configure_cpu_is_the_documented_opt_in():
     n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     assert f"--xla_force_host_platform_device_count={n}" in added and n_dev == n
     assert late and "before the first JAX computation" in late  # too late is an error, not a silent no-op
+
+
+def test_configure_cpu_compiles_a_closed_loop_as_one_function():
+    """The small-loop option reaches XLA: a closed loop's time loop is hoisted into one call.
+
+    XLA ignores a backend option it does not know, so a renamed option would only show as a
+    slower tuning run; the compiled program's text says whether the hoisting happened.
+    """
+    code = ("import json, ehss_jax; added = ehss_jax.configure_cpu(); import jax, jax.numpy as jnp\n"
+            "from ehss_jax.simulate import simulate\n"
+            "s = ehss_jax.paper(); cfg = ehss_jax.SimConfig(duration=0.05, precision='float32')\n"
+            "f = jax.jit(lambda g: simulate('pid', g, s.params, s.scenario, jax.random.PRNGKey(0), cfg).metrics.rmse_mm)\n"
+            "txt = f.lower(s.gains('pid')).compile().as_text()\n"
+            "print(json.dumps([added, txt.count('xla_cpu_small_call')]))")
+    added, hoisted = _fresh_interpreter(code)
+    assert any("xla_cpu_small_while_loop_byte_threshold" in a for a in added)
+    assert hoisted >= 1
+    # and without it (XLA's default threshold of 1 KiB), the same loop is not hoisted
+    plain = code.replace("added = ehss_jax.configure_cpu()", "added = []")
+    assert _fresh_interpreter(plain)[1] == 0
