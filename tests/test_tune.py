@@ -219,6 +219,21 @@ def test_batched_trials_tune_plan_their_gradients_and_charge_each_point(cvar_pid
     assert b["evaluations"] <= 40 and b["forward_passes"] == (hist["kind"] == "forward").sum()
 
 
+def test_the_price_of_a_gradient_ignores_first_calls_and_disturbed_timings(monkeypatch):
+    """grad_cost_measured's ratio, under a clock the two programs advance by known amounts: a
+    first execution's one-off cost and one disturbed timing do not enter it."""
+    from ehss_jax.experiments import tune
+
+    clock = [0.0]
+    monkeypatch.setattr(tune.time, "perf_counter", lambda: clock[0])
+    costs = {"slow": iter([100.0, 7.0, 7.5, 30.0]), "fast": iter([50.0, 2.0, 9.0, 2.5])}
+
+    def run(name):
+        clock[0] += next(costs[name])
+    assert tune._price_ratio(lambda: run("slow"), lambda: run("fast")) == pytest.approx(3.5)
+    assert all(next(c, None) is None for c in costs.values())  # each ran exactly 1 + 3 times
+
+
 @pytest.mark.slow  # a second tuning run, traced again: about 10 s
 def test_tuning_is_reproducible(cvar_pid_run, tmp_path):
     spec, cfg, a, out = cvar_pid_run

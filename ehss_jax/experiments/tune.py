@@ -644,6 +644,20 @@ def plan_rows(needed, m: int):
     return np.sort(np.concatenate([idx, np.flatnonzero(~needed)[:m - len(idx)]]))
 
 
+GRAD_COST_REPEATS = 3
+
+
+def _price_ratio(slow, fast, repeats: int = GRAD_COST_REPEATS) -> float:
+    """Wall time of ``slow()`` over that of ``fast()``: each once untimed, then the fastest of
+    ``repeats`` alternating timings of each (the minimum is the least disturbed by other work)."""
+    slow(), fast()
+    ts, tf = [], []
+    for _ in range(repeats):
+        t = time.perf_counter(); fast(); tf.append(time.perf_counter() - t)
+        t = time.perf_counter(); slow(); ts.append(time.perf_counter() - t)
+    return min(ts) / max(min(tf), 1e-9)
+
+
 def nominal_grad_cost(cfg: TuneConfig, informed: bool | None = None) -> float:
     """Forward-pass equivalents charged per gradient: 1 + one per tangent in forward mode;
     in reverse mode the checkpointed forward, its recomputation and the adjoint sweep (about
@@ -826,12 +840,18 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
         return {k: float(v) for k, v in c(jnp.asarray(phi, dtype), b)[1].items() if k != "rows"}
 
     if gradient_based:  # the measured price of a gradient, in forward passes of the training batch
-        t = time.perf_counter(); fwd_train_c(jnp.asarray(phi0, dtype), train)[0].block_until_ready()
-        tf = time.perf_counter() - t
-        t = time.perf_counter()
-        # the price of the program the steps use (from the tail: m of the n runs)
-        jax.block_until_ready(first()(jnp.asarray(phi0, dtype), *(sub0 if has_tail else (train,)), jnp.int32(n_steps)))
-        grad_cost_measured = (time.perf_counter() - t) / max(tf, 1e-9)
+        # the price of the program the steps use (from the tail: m of the n runs). A program's
+        # first execution pays one-off costs (buffers, thread pools), and one timing on a shared
+        # machine varies by tens of per cent: so each program runs once untimed, then the fastest
+        # of GRAD_COST_REPEATS alternating timings of each is compared.
+        def fwd():
+            fwd_train_c(jnp.asarray(phi0, dtype), train)[0].block_until_ready()
+
+        def grad():
+            jax.block_until_ready(first()(jnp.asarray(phi0, dtype), *(sub0 if has_tail else (train,)),
+                                          jnp.int32(n_steps)))
+
+        grad_cost_measured = _price_ratio(grad, fwd)
     start_train, start_val = aux_of(phi0, "train"), aux_of(phi0, "val")
     validations = []
 
