@@ -23,7 +23,8 @@ the user has not set it in ``XLA_FLAGS`` and ``EHSS_JAX_PLATFORM_DEFAULTS`` is n
   closed-loop sample has about 40 fusions plus 30 per substep, so a tuning batch of 70 runs
   spent most of its forward pass on dispatch (benchmarks/RESULTS.md, session 23). With
   ``SMALL_LOOP_BYTES``, every closed-loop program of this package is one function: a tuning
-  batch's forward pass ran about 2x faster, a 2560-row sweep block 6 % faster (session 27).
+  batch's forward pass ran 1.4x faster and its gradients 1.6x to 1.8x, a 2560-row sweep block
+  6 % faster (sessions 27 and 28).
   The hoisted function runs on one thread, which is what one device per core wants anyway.
   XLA compiles the hoisted loop through another emitter, so results round differently in
   their last bits (through the bench sensors' quantiser, RMSEs move by about 1e-5 relative).
