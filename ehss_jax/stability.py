@@ -131,11 +131,12 @@ def _log_radius_jvp(primals, tangents):
     # (A complex pair's two members have the same modulus and the same derivative of it.)
     # Written in real arithmetic so that it stays linear in dJ and transposes (reverse mode).
     (J,), (dJ,) = primals, tangents
-    lam, V = jnp.linalg.eig(J)
+    # one LAPACK call for both sets of eigenvectors, paired by index (half the price of a second
+    # decomposition of J^T, whose eigenvalues had to be matched to J's by distance). LAPACK's left
+    # eigenvector u has u^H J = lambda u^H, so w = conj(u) is J^T's right one.
+    lam, U, V = jax.lax.linalg.eig(J, compute_left_eigenvectors=True, compute_right_eigenvectors=True)
     i = jnp.argmax(jnp.abs(lam))
-    lm, v = lam[i], V[:, i]
-    mu, W = jnp.linalg.eig(J.T)  # left eigenvectors of J
-    w = W[:, jnp.argmin(jnp.abs(mu - lm))]
+    lm, v, w = lam[i], V[:, i], jnp.conj(U[:, i])
     den = w @ v
     a = jnp.abs(lm)
     tiny = jnp.finfo(J.dtype).tiny

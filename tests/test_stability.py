@@ -49,6 +49,17 @@ def test_log_spectral_radius_derivative():
     eps = 1e-6
     fd = (numpy_log_radius(A + eps * dA) - numpy_log_radius(A - eps * dA)) / (2 * eps)
     assert d == pytest.approx(fd, rel=1e-3, abs=1e-6)
+    # a complex dominant pair in a badly scaled matrix (the left and right eigenvectors must be
+    # paired to the same eigenvalue, and conjugated correctly, for this to match)
+    R = np.array([[0.6, -0.7], [0.7, 0.6]])
+    C = np.block([[R, rng.normal(size=(2, 3))], [np.zeros((3, 2)), np.diag([0.5, -0.4, 0.2])]])
+    D = np.diag(10.0 ** rng.uniform(-5, 5, 5))
+    C = jnp.asarray(D @ C @ np.linalg.inv(D))
+    assert np.iscomplex(np.linalg.eigvals(np.asarray(C))[np.argmax(np.abs(np.linalg.eigvals(np.asarray(C))))])
+    dC = jnp.asarray(D @ rng.normal(size=(5, 5)) @ np.linalg.inv(D))
+    d = float(jax.grad(lambda s: stab.log_spectral_radius(C + s * dC))(0.0))
+    fd = (numpy_log_radius(C + eps * dC) - numpy_log_radius(C - eps * dC)) / (2 * eps)
+    assert d == pytest.approx(fd, rel=1e-4, abs=1e-7)
     twin = jnp.diag(jnp.array([0.8, 0.8, 0.3]))
     g = jax.grad(lambda M: stab.log_spectral_radius(M))(twin)
     assert np.all(np.isfinite(np.asarray(g)))
