@@ -65,6 +65,39 @@ def test_log_spectral_radius_derivative():
     assert np.all(np.isfinite(np.asarray(g)))
 
 
+def test_wfc_growth_derivative_matches_central_differences():
+    """The growth's derivative in w/FC's gains (reverse mode, as its tuning takes it) is that of
+    its value, by central differences of the values: through the controller's estimates and
+    integrator, the balancing and the frozen-state removal. The derivative is taken by one
+    second-order tangent along the dominant eigenvector, not from the whole Jacobian's."""
+    from ehss_jax.experiments.gains import read_gains_file
+
+    st = Setup()
+    cfg = SimConfig(duration=0.5, substeps=3)
+    names = ("k1", "k2s1", "kI", "gamma1", "G1", "G3")
+    # the shipped robust design with k1 ten times too high: a loop that grows (about 150/s),
+    # where the tuner uses this derivative (at the design itself the dominant mode is neutral)
+    base = st.gains("wfc")._replace(**read_gains_file("robust")["wfc"])
+    base = base._replace(k1=10.0 * base.k1)
+    phi = jnp.log(jnp.array([getattr(base, n) for n in names]))
+
+    # the operating points are held (growth_rates' contract), so the differences hold them too
+    X, k = stab.operating_points("wfc", base, st.params, st.scenario, st.model, cfg, n_points=4)
+
+    def growth(p):
+        g = base._replace(**{n: jnp.exp(p[i]) for i, n in enumerate(names)})
+        return stab.growth_rates("wfc", g, st.params, st.scenario, st.model, cfg, X, k)
+
+    rates = jax.jit(growth)
+    jac = np.asarray(jax.jit(jax.jacrev(growth))(phi))  # (points, gains)
+    eps = 1e-5
+    fd = np.stack([(np.asarray(rates(phi + eps * e)) - np.asarray(rates(phi - eps * e))) / (2 * eps)
+                   for e in np.eye(len(names))], axis=1)
+    assert np.all(np.asarray(rates(phi)) > 50.0)
+    assert np.all(np.isfinite(jac)) and np.abs(fd).max() > 1.0  # the rates do move with these gains
+    np.testing.assert_allclose(jac, fd, rtol=2e-4, atol=1e-4 * np.abs(fd).max())
+
+
 def test_tracking_state_balances_the_momentum_and_the_orifices():
     """The operating point carries the reference's force and passes the piston's flow,
     by MODEL.md section 1 written out here."""
