@@ -21,9 +21,7 @@ The growth rate of sample map J is ``rate * log(spectral radius of J)`` [1/s]. T
 eigenvalues come from the eigensolver; the derivative is that of the dominant eigenvalue,
 ``w^T dJ v / w^T v`` with its right and left eigenvectors (a custom JVP: the solver's own
 derivative involves every eigenvector and is NaN as soon as any two eigenvalues coincide,
-as the zero ones of a sample map do). Along the reference, ``dJ v`` is the map's second
-derivative along v and the gains' tangent, so the whole Jacobian is never differentiated
-(:func:`growth_rates`). A state that the sample leaves exactly as it is (a
+as the zero ones of a sample map do). A state that the sample leaves exactly as it is (a
 dummy controller state, an estimate pinned at its projection bound) contributes the
 eigenvalue 1 whatever the gains; its row and column are removed first.
 
@@ -39,8 +37,6 @@ Assumptions, stated so a user can judge the number:
 """
 
 from __future__ import annotations
-
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -128,13 +124,13 @@ def _log_radius(J):
     return jnp.log(jnp.max(jnp.abs(lam)) + jnp.finfo(J.dtype).tiny)
 
 
-def _dominant(J):
-    """``(log|lambda|, q, v, w)`` of J's dominant eigenvalue lambda: its right and left
-    eigenvectors (``J v = lambda v``, ``w^T J = lambda w^T``) and q, with which the
-    first-order perturbation of a simple eigenvalue, ``d lambda = w^T dJ v / w^T v``, gives
-    ``d log|lambda| = Re(q w^T dJ v)``. (A complex pair's two members have the same modulus
-    and the same derivative of it.) q is 0 where the dominant eigenvalue is defective or
-    repeated (``w^T v = 0``): no derivative exists there, so it contributes none."""
+@_log_radius.defjvp
+def _log_radius_jvp(primals, tangents):
+    # d|lambda| of the dominant eigenvalue from its right and left eigenvectors,
+    # d lambda = w^T dJ v / w^T v: the first-order perturbation of a simple eigenvalue.
+    # (A complex pair's two members have the same modulus and the same derivative of it.)
+    # Written in real arithmetic so that it stays linear in dJ and transposes (reverse mode).
+    (J,), (dJ,) = primals, tangents
     # one LAPACK call for both sets of eigenvectors, paired by index (half the price of a second
     # decomposition of J^T, whose eigenvalues had to be matched to J's by distance). LAPACK's left
     # eigenvector u has u^H J = lambda u^H, so w = conj(u) is J^T's right one.
@@ -144,42 +140,16 @@ def _dominant(J):
     den = w @ v
     a = jnp.abs(lm)
     tiny = jnp.finfo(J.dtype).tiny
+    # a defective or repeated dominant eigenvalue has no derivative (w^T v = 0); it contributes none
     ok = jnp.isfinite(den) & (jnp.abs(den) > 1e-10)
     q = jnp.where(ok, jnp.conj(lm) / jnp.where(ok, den, 1.0), 0.0) / (a * a + tiny)
-    return jnp.log(a + tiny).astype(J.dtype), q, v, w
-
-
-def _re_q_wdv(q, w, dvr, dvi, dtype):
-    """Re(q w^T (dvr + i dvi)) in real arithmetic, so that it stays linear in the tangents and
-    transposes (reverse mode)."""
-    wr, wi = jnp.real(w).astype(dtype), jnp.imag(w).astype(dtype)
+    vr, wr = jnp.real(v).astype(J.dtype), jnp.real(w).astype(J.dtype)
+    vi, wi = jnp.imag(v).astype(J.dtype), jnp.imag(w).astype(J.dtype)
+    dvr, dvi = dJ @ vr, dJ @ vi
     pr = wr @ dvr - wi @ dvi
     pi = wr @ dvi + wi @ dvr
-    return jnp.real(q).astype(dtype) * pr - jnp.imag(q).astype(dtype) * pi
-
-
-@_log_radius.defjvp
-def _log_radius_jvp(primals, tangents):
-    (J,), (dJ,) = primals, tangents
-    lr, q, v, w = _dominant(J)
-    vr, vi = jnp.real(v).astype(J.dtype), jnp.imag(v).astype(J.dtype)
-    return lr, _re_q_wdv(q, w, dJ @ vr, dJ @ vi, J.dtype)
-
-
-def _conditioned(J):
-    """``(Jb, d, kept)``: J with its frozen states removed and balanced, ``Jb = D^-1 J D``,
-    D = diag(d); ``kept`` marks the states not removed.
-
-    Rows that are exactly unit vectors (states the sample leaves unchanged) contribute the
-    eigenvalue 1 whatever the gains; their rows and columns are zeroed. A loop's states
-    differ by decades in scale (m, Pa, V), so a diagonal similarity (not differentiated; it
-    keeps the eigenvalues) conditions the eigenvectors.
-    """
-    n = J.shape[0]
-    frozen = jnp.all(J == jnp.eye(n, dtype=J.dtype), axis=1)
-    J = jnp.where(frozen[:, None] | frozen[None, :], 0.0, J)
-    d = jax.lax.stop_gradient(_balance(J))
-    return J * (d[None, :] / d[:, None]), d, ~frozen
+    d = jnp.real(q).astype(J.dtype) * pr - jnp.imag(q).astype(J.dtype) * pi
+    return jnp.log(a + tiny).astype(J.dtype), d
 
 
 def log_spectral_radius(J):
@@ -189,7 +159,13 @@ def log_spectral_radius(J):
     first. The derivative is zero where the dominant eigenvalue is defective (no derivative
     exists there).
     """
-    return _log_radius(_conditioned(J)[0])
+    n = J.shape[0]
+    frozen = jnp.all(J == jnp.eye(n, dtype=J.dtype), axis=1)
+    J = jnp.where(frozen[:, None] | frozen[None, :], 0.0, J)
+    # a loop's states differ by decades in scale (m, Pa, V): a diagonal similarity (not
+    # differentiated; it keeps the eigenvalues) conditions the eigenvectors
+    d = jax.lax.stop_gradient(_balance(J))
+    return _log_radius(J * (d[None, :] / d[:, None]))
 
 
 def _balance(A, iters=8):
@@ -208,50 +184,6 @@ def _balance(A, iters=8):
     return d
 
 
-def _flat_map(controller: str, config: SimConfig, args, X, t):
-    """The sample map on the flattened loop state: ``X -> X'`` at time t, ``args`` =
-    (gains, params, scenario, model) already cast to the run's dtype."""
-    gains, params, scenario, model = args
-    ctrl = CONTROLLERS[controller]
-    dtype = dtype_of(config)
-    X0 = (jnp.zeros(6, dtype), ctrl.init(gains, model, dtype), jnp.zeros((), dtype), jnp.zeros((), dtype),
-          jnp.zeros((), dtype))
-    _, unravel = ravel_pytree(X0)
-    f = _loop(controller, gains, params, scenario, model, config)
-    return ravel_pytree(f(unravel(X), t))[0]
-
-
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
-def _point_log_radius(controller, config, args, X, t):
-    """log spectral radius of the sample map's Jacobian in X at one operating point."""
-    J = jax.jacfwd(_flat_map, argnums=3)(controller, config, args, X, t)
-    return log_spectral_radius(J)
-
-
-@_point_log_radius.defjvp
-def _point_log_radius_jvp(controller, config, primals, tangents):
-    # d log|lambda| = Re(q w^T dJ v) needs dJ only along the dominant eigenvector: the second
-    # derivative of the map along (v, tangent), one nested tangent per part of v, not the
-    # derivative of the whole Jacobian (one tangent per state, each differentiated again).
-    args, X, t = primals
-    J = jax.jacfwd(_flat_map, argnums=3)(controller, config, args, X, t)
-    Jb, d, kept = _conditioned(J)
-    lr, q, vb, wb = _dominant(Jb)
-    # back from the balanced coordinates (Jb = D^-1 J D): J's eigenvectors are D vb and D^-1 wb.
-    # A removed state's entries are zero (up to rounding: its row and column of Jb are, and lambda is
-    # not), as the removal makes its part of dJ.
-    v, w = jnp.where(kept, vb * d, 0.0), jnp.where(kept, wb / d, 0.0)
-    dtype = J.dtype
-    vr, vi = jnp.real(v).astype(dtype), jnp.imag(v).astype(dtype)
-
-    def along_v(a, x, tt):
-        fx = lambda y: _flat_map(controller, config, a, y, tt)
-        return jax.jvp(fx, (x,), (vr,))[1], jax.jvp(fx, (x,), (vi,))[1]
-
-    _, (dvr, dvi) = jax.jvp(along_v, primals, tangents)
-    return lr, _re_q_wdv(q, w, dvr, dvi, dtype)
-
-
 def growth_rates(controller: str, gains, params: Params, scenario: Scenario, model: Model | None,
                  config: SimConfig, X, k):
     """Growth rate [1/s] of the frozen linearised loop at each operating point (X, k).
@@ -260,10 +192,20 @@ def growth_rates(controller: str, gains, params: Params, scenario: Scenario, mod
     """
     dtype = dtype_of(config)
     model = Model() if model is None else model
-    args = cast((gains, params, scenario, model), dtype)
+    gains, params, scenario, model = cast((gains, params, scenario, model), dtype)
+    ctrl = CONTROLLERS[controller]
+    X0 = (jnp.zeros(6, dtype), ctrl.init(gains, model, dtype), jnp.zeros((), dtype), jnp.zeros((), dtype),
+          jnp.zeros((), dtype))
+    _, unravel = ravel_pytree(X0)
+    f = _loop(controller, gains, params, scenario, model, config)
     T = 1.0 / config.rate
-    return jax.vmap(lambda Xf, kk: _point_log_radius(controller, config, args, Xf, kk.astype(dtype) * T))(X, k) \
-        * config.rate
+
+    def one(Xf, kk):
+        t = kk.astype(dtype) * T
+        J = jax.jacfwd(lambda v: ravel_pytree(f(unravel(v), t))[0])(Xf)
+        return log_spectral_radius(J) * config.rate
+
+    return jax.vmap(one)(X, k)
 
 
 def loop_growth(controller: str, gains, params: Params, scenario: Scenario, model: Model | None = None,

@@ -68,8 +68,7 @@ def test_log_spectral_radius_derivative():
 def test_wfc_growth_derivative_matches_central_differences():
     """The growth's derivative in w/FC's gains (reverse mode, as its tuning takes it) is that of
     its value, by central differences of the values: through the controller's estimates and
-    integrator, the balancing and the frozen-state removal. The derivative is taken by one
-    second-order tangent along the dominant eigenvector, not from the whole Jacobian's."""
+    integrator, the balancing and the frozen-state removal."""
     from ehss_jax.experiments.gains import read_gains_file
 
     st = Setup()
