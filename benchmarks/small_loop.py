@@ -38,18 +38,6 @@ ROOT = Path(__file__).resolve().parents[1]
 XLA_DEFAULT_BYTES = 1024  # XLA's own small_while_loop_byte_threshold (tests/test_package.py checks it hoists nothing)
 
 
-def _best(fn, repeats):
-    import jax
-
-    jax.block_until_ready(fn())  # a program's first run pays one-off costs
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn())
-        ts.append(time.perf_counter() - t)
-    return min(ts)
-
-
 def _tune_programs(spec_path, ctrl, substeps, repeats):
     """{program: seconds} for one tune spec at a fixed count, plus the hoisted-loop count."""
     import jax
@@ -58,6 +46,7 @@ def _tune_programs(spec_path, ctrl, substeps, repeats):
 
     from ehss_jax.experiments import accuracy
     from ehss_jax.experiments import tune as T
+    from tune_batch import best  # the fastest of reps calls after an untimed one (benchmarks/ is on the path)
 
     spec, cfg = T.load_tune(spec_path)
     spec = accuracy.resolved(spec, {ctrl: substeps})
@@ -67,7 +56,7 @@ def _tune_programs(spec_path, ctrl, substeps, repeats):
     n = len(train[1])
     phi = jnp.asarray(np.log([cfg.init[k] for k in cfg.gains]), dtype)
     fwd = jax.jit(T.make_loss(spec, cfg, spec.config())).lower(phi, train).compile()
-    out = {"runs": n, "forward": _best(lambda: fwd(phi, train)[0], repeats),
+    out = {"runs": n, "forward": best(lambda: fwd(phi, train)[0], reps=repeats),
            "hoisted": fwd.as_text().count("xla_cpu_small_call")}
     w = jnp.int32(spec.n_steps)
     for label, informed in (("gradient, informed", True), ("gradient, pathwise", False)):
@@ -76,7 +65,7 @@ def _tune_programs(spec_path, ctrl, substeps, repeats):
         m, fg = T.tail_gradient(spec, cfg, config, n, informed)
         sub = (T._gather(train, np.arange(m)), jnp.zeros(m, bool))
         prog = jax.jit(fg).lower(phi, *sub, w).compile()
-        out[label] = _best(lambda: prog(phi, *sub, w), repeats)
+        out[label] = best(lambda: prog(phi, *sub, w), reps=repeats)
         out["tail_runs"] = m
     return out
 
@@ -124,7 +113,9 @@ def main(argv=None):
     if args.child:
         return child(args.substeps, args.repeats, args.block)
 
+    import jax
     from ehss_jax._platform import SMALL_LOOP_BYTES
+    from tune_compare import emit
 
     settings = {"XLA default": XLA_DEFAULT_BYTES, "configure_cpu": SMALL_LOOP_BYTES}
     got = {k: [] for k in settings}
@@ -135,14 +126,8 @@ def main(argv=None):
             got[k].append(run_child(settings[k], args))
             print(f"round {r + 1}, {k}: done ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
 
-    def best(k, path):
-        vals = []
-        for res in got[k]:
-            v = res
-            for p in path:
-                v = v[p]
-            vals.append(v)
-        return min(vals)
+    def best(k, path):  # the fastest over the rounds
+        return min(res[path[0]][path[1]] for res in got[k])
 
     rows = []
     wfc, pid = got["configure_cpu"][0]["tune_wfc"], got["configure_cpu"][0]["tune_pid"]
@@ -153,8 +138,6 @@ def main(argv=None):
                 rows.append((f"{spec} {prog} ({runs} runs)", (spec, prog)))
     for c in ("pid", "bsc", "wfc"):
         rows.append((f"sweep block, {c} ({args.block} rows, float32, 1 s)", ("sweep", c)))
-    import jax
-
     lines = [f"\n## Each time loop as one function, side by side ({datetime.date.today().isoformat()})\n",
              f"`python benchmarks/small_loop.py --substeps {args.substeps} --rounds {args.rounds} "
              f"--repeats {args.repeats} --block {args.block}`; JAX {jax.__version__}, {os.cpu_count()} CPUs. "
@@ -172,10 +155,7 @@ def main(argv=None):
                  + ", ".join(f"{k} {v:.2f}" for k, v in ratio.items()) + " (issue 12's limit: 8).")
     lines.append("- hoisted loops in the compiled w/FC forward pass: "
                  + ", ".join(f"{k} {sorted({r['tune_wfc']['hoisted'] for r in got[k]})}" for k in settings) + ".")
-    text = "\n".join(lines)
-    print(text)
-    with open(args.out, "a") as f:
-        f.write(text + "\n")
+    emit(lines, args.out)
 
 
 if __name__ == "__main__":
