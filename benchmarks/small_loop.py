@@ -9,13 +9,15 @@ shared machine falls on both. Each child times, after one untimed call, the fast
 ``--repeats`` calls of:
 
 * tune_wfc's programs at a fixed substep count (float64, the spec's 70 training runs): the
-  forward pass of the loss, and the gradient programs the tuner's steps use (the CVaR tail's
-  sub-batch, stability-informed and plain pathwise, reverse mode);
+  forward pass of the loss, and the gradients the tuner's steps take (the CVaR tail's
+  sub-batch, stability-informed and plain pathwise, reverse mode), from the programs
+  ``run_tune`` compiles: one gradient program for both fields and the stability analysis;
 * tune_pid's forward pass and its forward-mode tail gradient (3 gains);
 * one sweep block per controller (float32, bench sensors, ``--block`` rows, 1 s), the
   program ``ehss sweep`` runs (``benchmarks/bench.py``'s ``engine_rate``).
 
-Each child also reports how many hoisted loops (``xla_cpu_small_call``) its compiled w/FC
+Each child also reports each program's compile time (JAX's persistent cache is off in the
+children), the first round's printed, and how many hoisted loops (``xla_cpu_small_call``) its compiled w/FC
 forward pass holds, so a setting that did not reach XLA shows as 0 rather than as a
 mysteriously small ratio. Figures are printed and appended to benchmarks/RESULTS.md (or
 ``--out``); nothing is asserted.
@@ -39,7 +41,8 @@ XLA_DEFAULT_BYTES = 1024  # XLA's own small_while_loop_byte_threshold (tests/tes
 
 
 def _tune_programs(spec_path, ctrl, substeps, repeats):
-    """{program: seconds} for one tune spec at a fixed count, plus the hoisted-loop count."""
+    """{program: seconds} for one tune spec at a fixed count, the compile time of each program
+    (``compile``), and the hoisted-loop count."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -53,20 +56,31 @@ def _tune_programs(spec_path, ctrl, substeps, repeats):
     config = spec.config()._replace(checkpoint_every=cfg.checkpoint_every if cfg.mode == "reverse" else 0)
     dtype = np.float64 if spec.precision == "float64" else np.float32
     train = T.make_batch(spec, spec.seed, spec.n_samples, corners=cfg.corners, plants=cfg.plants)
-    n = len(train[1])
-    phi = jnp.asarray(np.log([cfg.init[k] for k in cfg.gains]), dtype)
-    fwd = jax.jit(T.make_loss(spec, cfg, spec.config())).lower(phi, train).compile()
+    n, k = len(train[1]), len(cfg.gains)
+    phi = jnp.asarray(np.log([cfg.init[g] for g in cfg.gains]), dtype)
+    comp = {}
+
+    def compiled(label, fn, *example):
+        t = time.perf_counter()
+        c = jax.jit(fn).lower(*example).compile()
+        comp[label] = time.perf_counter() - t
+        return c
+
+    fwd = compiled("forward", T.make_loss(spec, cfg, spec.config()), phi, train)
     out = {"runs": n, "forward": best(lambda: fwd(phi, train)[0], reps=repeats),
-           "hoisted": fwd.as_text().count("xla_cpu_small_call")}
-    w = jnp.int32(spec.n_steps)
+           "hoisted": fwd.as_text().count("xla_cpu_small_call"), "compile": comp}
+    # the programs run_tune compiles: one tail gradient program both fields share, and the
+    # stability analysis's own (tune.make_direction) for the informed field
+    m, fg = T.tail_gradient(spec, cfg, config, n, False)
+    sub = (T._gather(train, np.arange(m)), jnp.zeros(m, bool), jnp.int32(spec.n_steps), jnp.ones(m, dtype))
+    grad_c = compiled("gradient program (both fields)", fg, phi, *sub, T.no_direction(m, k, dtype))
+    dir_c = compiled("stability analysis", T.make_direction(spec, cfg, config), phi, sub[0]) if cfg.stability else None
+    out["tail_runs"] = m
     for label, informed in (("gradient, informed", True), ("gradient, pathwise", False)):
         if informed and not cfg.stability:
             continue
-        m, fg = T.tail_gradient(spec, cfg, config, n, informed)
-        sub = (T._gather(train, np.arange(m)), jnp.zeros(m, bool))
-        prog = jax.jit(fg).lower(phi, *sub, w).compile()
-        out[label] = best(lambda: prog(phi, *sub, w), reps=repeats)
-        out["tail_runs"] = m
+        g = T.field_gradient(grad_c, dir_c, informed, k, dtype)
+        out[label] = best(lambda: g(phi, *sub), reps=repeats)
     return out
 
 
@@ -81,8 +95,10 @@ def child(substeps, repeats, block):
     res = {"flags": os.environ.get("XLA_FLAGS", "")}
     res["tune_wfc"] = _tune_programs(str(ROOT / "sweeps/tune_wfc.toml"), "wfc", substeps, repeats)
     res["tune_pid"] = _tune_programs(str(ROOT / "sweeps/tune_pid.toml"), "pid", substeps, repeats)
-    res["sweep"] = {c: engine_rate(c, block, "float32", 1.0, block=block, reps_s=2.0, substeps=substeps)["run_s"]
-                    for c in ("pid", "bsc", "wfc")}
+    rates = {c: engine_rate(c, block, "float32", 1.0, block=block, reps_s=2.0, substeps=substeps)
+             for c in ("pid", "bsc", "wfc")}
+    res["sweep"] = {c: r["run_s"] for c, r in rates.items()}
+    res["sweep_compile"] = {c: r["compile_s"] for c, r in rates.items()}
     print("RESULT " + json.dumps(res))
 
 
@@ -90,6 +106,7 @@ def run_child(threshold, args):
     """One interpreter at ``threshold``; the other flags as configure_cpu sets them."""
     env = dict(os.environ)
     env.pop("EHSS_JAX_PLATFORM_DEFAULTS", None)
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)  # compile times are of real compiles
     opt = f"--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold={threshold}"
     env["XLA_FLAGS"] = " ".join(x for x in (env.get("XLA_FLAGS", ""), opt) if x)
     cmd = [sys.executable, __file__, "--child", "--substeps", str(args.substeps), "--repeats", str(args.repeats),
@@ -149,6 +166,15 @@ def main(argv=None):
     for label, path in rows:
         a, b = best("XLA default", path), best("configure_cpu", path)
         lines.append(f"| {label} | {a:.4f} | {b:.4f} | {a / b:.2f}x |")
+    lines += ["", "Compile time of each program (the first round's interpreter, no persistent cache):", "",
+              f"| program | XLA default s | configure_cpu s | ratio |", "|---|---|---|---|"]
+    for spec in ("tune_wfc", "tune_pid"):
+        for prog, a in got["XLA default"][0][spec]["compile"].items():
+            b = got["configure_cpu"][0][spec]["compile"][prog]
+            lines.append(f"| {spec} {prog} | {a:.1f} | {b:.1f} | {b / a:.2f}x |")
+    for c in ("pid", "bsc", "wfc"):
+        a, b = (got[k][0]["sweep_compile"][c] for k in settings)
+        lines.append(f"| sweep block, {c} | {a:.1f} | {b:.1f} | {b / a:.2f}x |")
     ratio = {k: best(k, ("tune_wfc", "gradient, informed")) / best(k, ("tune_wfc", "forward")) for k in settings}
     lines.append("")
     lines.append("- tune_wfc's informed gradient in forward passes of the training batch: "

@@ -69,20 +69,24 @@ def main(path="sweeps/tune_wfc.toml"):
     _, aux = jax.jit(f_loss)(phi, train)
     print("\n| tail gradient | rows | time | forward passes | charged |\n|---|---|---|---|---|")
     w = jnp.int32(spec.n_steps)
+    plan = T.tail_gradient(spec, cfg, config, n, False)
+    if plan is None:
+        print("no tail gradient for this loss")
+        return
+    m, fg = plan  # the programs run_tune compiles: one gradient program for both fields, the analysis its own
+    idx = T.plan_rows(np.asarray(aux["rows"]["needed"]), m)
+    sub, tail = T._gather(train, idx), jnp.asarray(np.asarray(aux["rows"]["tail"])[idx])
+    keep = jnp.ones(m, dtype)
+    grad_c = jax.jit(fg).lower(phi, sub, tail, w, keep, T.no_direction(m, len(phi), dtype)).compile()
+    dir_c = jax.jit(T.make_direction(spec, cfg, config)).lower(phi, sub).compile() if cfg.stability else None
     for informed in (True, False):
-        plan = T.tail_gradient(spec, cfg, config, n, stability=informed)
-        if plan is None:
-            print("no tail gradient for this loss")
-            break
-        m, fg = plan
-        idx = T.plan_rows(np.asarray(aux["rows"]["needed"]), m)
-        sub, tail = T._gather(train, idx), jnp.asarray(np.asarray(aux["rows"]["tail"])[idx])
-        c = jax.jit(fg).lower(phi, sub, tail, w).compile()
-        t = best(c, phi, sub, tail, w)
+        if informed and dir_c is None:
+            continue
+        g = T.field_gradient(grad_c, dir_c, informed, len(phi), dtype)
+        t = best(g, phi, sub, tail, w, keep)
         kind = "stability-informed" if informed else "pathwise"
         print(f"| {kind} | {m} of {n} | {t:.3f} s | {t / t1:.2f} | {T.nominal_grad_cost(cfg, informed) * m / n:.2f} |",
               flush=True)
-
 
 if __name__ == "__main__":
     main(*sys.argv[1:])

@@ -260,9 +260,10 @@ def test_the_cvar_gradient_from_its_tail_runs_is_the_whole_batch_gradient(inform
     derivatives plus the overdrive penalty's, stability-informed."""
     import dataclasses
 
-    from ehss_jax.experiments.tune import _gather, make_loss, plan_rows, tail_gradient
+    from ehss_jax.experiments.tune import (_gather, make_direction, make_loss, no_direction, plan_chunks, plan_rows,
+                                           tail_gradient)
 
-    spec, cfg, batch, phi, _, _, _, J_inf, terms, _ = informed
+    spec, cfg, batch, phi, J_plain, plain, _, J_inf, terms, _ = informed
     cfg = dataclasses.replace(cfg, loss="cvar", alpha=0.5, saturation_weight=1.0)
     n = len(batch[1])
     config = spec.config()
@@ -278,4 +279,22 @@ def test_the_cvar_gradient_from_its_tail_runs_is_the_whole_batch_gradient(inform
     g = np.asarray(jax.jit(fg)(phi, _gather(batch, idx), jnp.asarray(tail[idx]), jnp.int32(spec.n_steps)))
     ref = J_inf[0][worst].sum(axis=0) / k + (2 * terms[1][:, None] * J_inf[1]).sum(axis=0) / n
     np.testing.assert_allclose(g, ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())
-    assert plan_rows(np.ones(n, bool), m) is None  # needed runs that do not fit: the whole batch
+    assert plan_rows(np.ones(n, bool), m) is None  # needed runs that do not fit in one sub-batch
+    # the stability analysis as a program of its own, its direction passed in: the same gradient
+    direction = jax.jit(make_direction(spec, cfg, config))(phi, _gather(batch, idx))
+    g_dir = np.asarray(jax.jit(fg)(phi, _gather(batch, idx), jnp.asarray(tail[idx]), jnp.int32(spec.n_steps),
+                                   None, direction))
+    np.testing.assert_allclose(g_dir, g, rtol=1e-12, atol=1e-14 * np.abs(ref).max())
+    # every run treated as needed: its gradient summed over sub-batches (plan_chunks), each run
+    # kept in one of them, is still the whole batch's (a run outside the tail adds nothing)
+    chunks = plan_chunks(np.ones(n, bool), m)
+    assert len(chunks) == 2
+    g_sum = sum(np.asarray(jax.jit(fg)(phi, _gather(batch, i), jnp.asarray(tail[i]), jnp.int32(spec.n_steps),
+                                       jnp.asarray(keep))) for i, keep in chunks)
+    np.testing.assert_allclose(g_sum, ref, rtol=1e-9, atol=1e-12 * np.abs(ref).max())
+    # and the pathwise field through the same program: no run marked unstable gives the plain Jacobians'
+    plain_ref = J_plain[0][worst].sum(axis=0) / k + (2 * plain[1][:, None] * J_plain[1]).sum(axis=0) / n
+    g_plain = np.asarray(jax.jit(fg)(phi, _gather(batch, idx), jnp.asarray(tail[idx]), jnp.int32(spec.n_steps),
+                                     None, no_direction(m, len(phi), phi.dtype)))
+    np.testing.assert_allclose(g_plain, plain_ref, rtol=1e-9, atol=1e-12 * np.abs(plain_ref).max())
+    assert not np.allclose(plain_ref, ref, rtol=1e-3)  # the two fields differ here (the heavy plants grow)

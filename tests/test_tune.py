@@ -159,6 +159,30 @@ CVAR_PID = tune_text("pid", tune_extra='loss = "cvar"\nalpha = 0.5\nmax_evals = 
                      sensors="bench", precision="float32")
 
 
+def test_sub_batches_keep_every_needed_run_once():
+    """plan_chunks, over random masks: m rows each, every needed run kept in exactly one
+    sub-batch, nothing else kept, rows sorted and distinct within a sub-batch; one sub-batch
+    (plan_rows's rows) whenever the needed runs fit, else ceil(needed / m)."""
+    from ehss_jax.experiments.tune import plan_chunks, plan_rows
+
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        n = int(rng.integers(2, 40))
+        m = int(rng.integers(1, n))
+        needed = rng.random(n) < rng.random()
+        chunks = plan_chunks(needed, m)
+        kept = np.zeros(n, int)
+        for idx, keep in chunks:
+            assert len(idx) == len(keep) == m and np.all(np.diff(idx) > 0)
+            assert set(np.unique(keep)) <= {0.0, 1.0} and needed[idx[keep == 1]].all()
+            np.add.at(kept, idx[keep == 1], 1)
+        assert np.array_equal(kept, needed.astype(int))
+        assert len(chunks) == max(1, -(-int(needed.sum()) // m))
+        rows = plan_rows(needed, m)
+        if rows is not None:
+            assert np.array_equal(chunks[0][0], rows)
+
+
 @pytest.fixture(scope="module")
 def cvar_pid_run(tmp_path_factory):
     spec, cfg = spec_and_cfg(CVAR_PID)
@@ -172,13 +196,15 @@ def test_tuning_lowers_the_loss(cvar_pid_run):
     spec, cfg, a, out = cvar_pid_run
     assert a["method"] == "gradient" and a["gradients"] >= 2
     assert a["gradient_rows"] == 5 and a["gradients_from_tail"] + a["gradients_whole_batch"] == a["gradients"]
-    # each evaluation charged at its price: a forward pass 1, a gradient its nominal price
-    # (1 + 3 tangents + 1 for the linearisation) or 5/8 of it from the tail; a gradient of the
-    # pathwise field has no linearisation to pay for
+    # each evaluation charged at its price: a forward pass 1, a gradient 5/8 of its nominal
+    # price (1 + 3 tangents + 1 for the linearisation) from the tail, twice that where the needed
+    # runs fill two sub-batches (plus a forward pass where none was kept to plan from); a
+    # gradient of the pathwise field has no linearisation to pay for
     hist = pd.read_parquet(out / "history.parquet")
     c = a["grad_cost_nominal"]
     assert c == 5.0
-    price = {"forward": (1.0,), "gradient": (5 / 8 * c, c), "gradient_alt": (5 / 8 * (c - 1), c - 1)}
+    price = {"forward": (1.0,), **{kind: (5 / 8 * q, 10 / 8 * q, 1 + 10 / 8 * q)
+                                   for kind, q in (("gradient", c), ("gradient_alt", c - 1))}}
     spent = np.diff(hist["evaluations"].to_numpy())
     for kind, e in zip(hist["kind"].to_numpy()[1:], spent):
         assert any(e == pytest.approx(q) for q in price[kind]), (kind, e)

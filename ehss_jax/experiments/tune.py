@@ -391,6 +391,8 @@ def make_runs(spec: Spec, cfg: TuneConfig, config: SimConfig):
     ctrl = cfg.controller
 
     def runs(phi, batch, window=None, stability=False, smooth=False):
+        """``stability``: False (pathwise), True (stability-informed, the growth computed here) or
+        a precomputed ``(growth, J)`` from :func:`make_direction` for these rows."""
         setup, sids, cids, seed = batch
         if smooth:  # the quantiser's noise model: only ever differentiated (_smoothed)
             setup = setup._replace(sensors=quantiser_as_noise(setup.sensors))
@@ -409,8 +411,9 @@ def make_runs(spec: Spec, cfg: TuneConfig, config: SimConfig):
         over = jnp.where(div, 0.0, jnp.log1p(jax.nn.relu(m.u_peak / umax - 1.0)))
         u = jnp.where(div, 0.0, m.u_rms)
         growth = None
-        if stability:
-            r, over, growth = _stabilising(phi, cfg, setup, config, (r, over))
+        if stability is not False:
+            direction = None if stability is True else stability
+            r, over, growth = _stabilising(phi, cfg, setup, config, (r, over), direction)
         tail = _tail_mask(r, cfg) if cfg.loss == "cvar" else None  # once, for the loss and the plan
         base, pen = _contributions((r, over, u), cfg, r.shape[0], tail)
         needed, tail = _rows_with_derivative(r, over, cfg, tail)
@@ -424,18 +427,12 @@ def make_runs(spec: Spec, cfg: TuneConfig, config: SimConfig):
     return runs
 
 
-def _stabilising(phi, cfg, setup, config, terms):
-    """The per-run terms with an unstable run's derivative replaced by its stabilising direction.
+def _growth_direction(phi, cfg, setup, config):
+    """(growth, J) per run: the frozen linearised loop's growth rate (:func:`ehss_jax.stability.loop_growth`)
+    and its derivative in the tuned log gains ``phi`` (k,), both carrying no derivative.
 
-    A run whose frozen linearised loop grows (:func:`ehss_jax.stability.loop_growth` above
-    1/duration: e-fold or more over the run) limit-cycles or chatters against the valve; its
-    pathwise derivative is that of a chaotic time average and points nowhere useful, while
-    its error is set by the instability (benchmarks/RESULTS.md, issue 12). For such a run each term T keeps its
-    value and takes the derivative ``T * d(growth)/|d(growth)|``: per log unit of gains
-    along the direction that most reduces the growth, the term is credited with its own
-    size. Stable runs keep their (windowed) pathwise derivatives. Values are unchanged,
-    so the loss the line search accepts steps on is the true one.
-    """
+    Per gain a tangent in forward mode; with many gains (reverse mode) one reverse pass per
+    run costs less."""
     from .. import stability
 
     ctrl = cfg.controller
@@ -449,17 +446,67 @@ def _stabilising(phi, cfg, setup, config, terms):
     def growth(ph):
         return jax.vmap(one, in_axes=(None, *axes))(ph, *b)
 
-    # the direction of each run's growth, normalised per run (held: only its sign and the
-    # growth's own derivative matter). Per gain a tangent in forward mode; with many gains
-    # (reverse mode) one reverse pass per run costs less. The growth is evaluated once, here:
-    # the outer derivative needs only J, so it enters as a term linear in phi.
-    ph0 = jax.lax.stop_gradient(phi if phi.ndim == 1 else phi[0])  # per-run copies (make_runs) are equal
+    ph0 = jax.lax.stop_gradient(phi)
     if cfg.mode == "forward":
         gr, J = jax.vmap(lambda t: jax.jvp(growth, (ph0,), (t,)), out_axes=(None, 1))(
             jnp.eye(ph0.shape[0], dtype=ph0.dtype))
     else:
         gr, J = jax.vmap(jax.value_and_grad(one), in_axes=(None, *axes))(ph0, *b)
-    gr, J = jax.lax.stop_gradient(gr), jax.lax.stop_gradient(J)
+    return jax.lax.stop_gradient(gr), jax.lax.stop_gradient(J)
+
+
+def make_direction(spec: Spec, cfg: TuneConfig, config: SimConfig):
+    """``(phi, batch) -> (growth, J)``: :func:`_growth_direction` of a batch's runs, as its own program.
+
+    Why a program of its own: the gradient program then takes the direction as an input,
+    so one compiled gradient program serves both fields of method gradient (the
+    stability-informed one, and the plain pathwise one, given a growth of 0, which marks
+    no run unstable). Compiling the analysis inline gave each field a gradient program of
+    its own, and the reverse-mode w/FC programs take about a minute each to compile
+    (benchmarks/RESULTS.md, session 30). The direction is the same either way.
+    """
+    def direction(phi, batch):
+        setup = batch[0]
+        if _smoothed(cfg):  # the setup the gradient program's runs see (make_runs, smooth)
+            setup = setup._replace(sensors=quantiser_as_noise(setup.sensors))
+        return _growth_direction(jnp.asarray(phi), cfg, setup, config)
+    return direction
+
+
+def no_direction(n: int, k: int, dtype):
+    """A ``(growth, J)`` that marks none of n runs unstable: the plain pathwise field."""
+    return jnp.zeros(n, dtype), jnp.zeros((n, k), dtype)
+
+
+def field_gradient(grad, direction, informed: bool, k: int, dtype):
+    """``(phi, batch, *args) -> grad(phi, batch, *args, d)``: one field of method gradient over
+    the gradient program ``grad`` that both fields share, with ``d`` the stability analysis'
+    output ``direction(phi, batch)`` where ``informed``, else :func:`no_direction`."""
+    def g(phi, batch, *args):
+        d = direction(phi, batch) if informed else no_direction(batch[1].shape[0], k, dtype)
+        return grad(phi, batch, *args, d)
+    return g
+
+
+def _stabilising(phi, cfg, setup, config, terms, direction=None):
+    """The per-run terms with an unstable run's derivative replaced by its stabilising direction.
+
+    A run whose frozen linearised loop grows (:func:`ehss_jax.stability.loop_growth` above
+    1/duration: e-fold or more over the run) limit-cycles or chatters against the valve; its
+    pathwise derivative is that of a chaotic time average and points nowhere useful, while
+    its error is set by the instability (benchmarks/RESULTS.md, issue 12). For such a run each term T keeps its
+    value and takes the derivative ``T * d(growth)/|d(growth)|``: per log unit of gains
+    along the direction that most reduces the growth, the term is credited with its own
+    size. Stable runs keep their (windowed) pathwise derivatives. Values are unchanged,
+    so the loss the line search accepts steps on is the true one.
+
+    ``direction``: the runs' ``(growth, J)`` (:func:`make_direction`), or None to compute it here.
+    """
+    # the direction of each run's growth, normalised per run (held: only its sign and the
+    # growth's own derivative matter). The growth is evaluated once: the outer derivative
+    # needs only J, so it enters as a term linear in phi.
+    ph0 = jax.lax.stop_gradient(phi if phi.ndim == 1 else phi[0])  # per-run copies (make_runs) are equal
+    gr, J = _growth_direction(ph0, cfg, setup, config) if direction is None else direction
     norm = jnp.sqrt(jnp.sum(J * J, axis=1)) + jnp.finfo(J.dtype).tiny
     # a growth below 1/duration amplifies less than e-fold over the run, so it cannot be what sets
     # the run's error (and a neutral mode, e.g. LuGre's memory at rest, measures about 0)
@@ -585,15 +632,18 @@ def _capped_gradient(contrib, phi, n_rows: int, cfg: TuneConfig, cap: float):
 
 
 def _grad_fn(spec: Spec, cfg: TuneConfig, config: SimConfig, stability: bool | None = None):
-    """(phi, batch, window) -> (loss, gradient), forward or reverse mode; stability-informed
-    for method gradient with ``cfg.stability`` (``stability`` True/False: regardless), and each
-    run's derivative capped with ``cfg.log_sensitivity_cap`` (:func:`_capped_gradient`)."""
+    """(phi, batch, window, direction=None) -> (loss, gradient), forward or reverse mode;
+    stability-informed for method gradient with ``cfg.stability`` (``stability`` True/False:
+    regardless), and each run's derivative capped with ``cfg.log_sensitivity_cap``
+    (:func:`_capped_gradient`). A ``direction`` (:func:`make_direction`, or
+    :func:`no_direction` for the pathwise field) replaces the analysis made inline."""
     stability = _stability_informed(cfg) if stability is None else stability
     runs = make_runs(spec, cfg, config)
 
-    def fg(phi, batch, window):
+    def fg(phi, batch, window, direction=None):
         n = batch[1].shape[0]
-        v, g = _capped_gradient(_contributions_of(runs, cfg, stability, n, batch, window), phi, n, cfg, _cap(cfg))
+        how = stability if direction is None else direction
+        v, g = _capped_gradient(_contributions_of(runs, cfg, how, n, batch, window), phi, n, cfg, _cap(cfg))
         if _smoothed(cfg):  # the value is the quantised loop's
             v = runs(phi, batch)[1]["loss"]
         return v, g
@@ -613,13 +663,16 @@ def tail_gradient(spec: Spec, cfg: TuneConfig, config: SimConfig, n: int, stabil
 
     With the CVaR and no effort term only the tail and the overdriven runs have a
     derivative in the loss (:func:`_rows_with_derivative`; the CVaR's derivative is the
-    mean of its tail runs' derivatives). ``fg(phi, sub, tail, window)`` differentiates the
-    part of the loss that a sub-batch carries, ``sum(r[tail]) / k + saturation_weight *
-    sum(over^2) / n``: the whole batch's gradient when ``sub`` holds every needed run, the
-    other rows padding with no derivative (:func:`plan_rows`). m is fixed (the tail plus an
-    eighth of the batch for overdriven runs), so one program serves every step; a step whose
-    needed runs do not fit takes the whole batch's gradient. Half the runs of an alpha = 0.5
-    CVaR: about 0.6 of the price. Stability-informed and capped as :func:`_grad_fn`.
+    mean of its tail runs' derivatives). ``fg(phi, sub, tail, window, keep=None,
+    direction=None)`` differentiates the part of the loss that a sub-batch carries,
+    ``sum(r[tail]) / k + saturation_weight * sum(over^2) / n``, each row's share weighted by
+    ``keep`` (1 or 0; None: all 1): the whole batch's gradient when ``sub`` holds every needed
+    run, the other rows padding with no derivative (:func:`plan_rows`). m is fixed (the tail
+    plus an eighth of the batch for overdriven runs), so one program serves every step; a step
+    whose needed runs do not fit sums the gradients of several sub-batches, each needed run
+    kept in one of them (:func:`plan_chunks`), so that no whole-batch program is compiled.
+    Half the runs of an alpha = 0.5 CVaR: about 0.6 of the price. Stability-informed and
+    capped as :func:`_grad_fn`, with ``direction`` as there.
     """
     if not _tail_only(cfg):
         return None
@@ -630,8 +683,12 @@ def tail_gradient(spec: Spec, cfg: TuneConfig, config: SimConfig, n: int, stabil
     runs = make_runs(spec, cfg, config)
     stability = _stability_informed(cfg) if stability is None else stability
 
-    return m, lambda phi, sub, tail, window: _capped_gradient(
-        _contributions_of(runs, cfg, stability, n, sub, window, tail), phi, m, cfg, _cap(cfg))[1]
+    def fg(phi, sub, tail, window, keep=None, direction=None):
+        contrib = _contributions_of(runs, cfg, stability if direction is None else direction, n, sub, window, tail)
+        if keep is not None:
+            contrib = (lambda c: lambda ph: c(ph) * keep)(contrib)
+        return _capped_gradient(contrib, phi, m, cfg, _cap(cfg))[1]
+    return m, fg
 
 
 def plan_rows(needed, m: int):
@@ -642,6 +699,28 @@ def plan_rows(needed, m: int):
     if len(idx) > m:
         return None
     return np.sort(np.concatenate([idx, np.flatnonzero(~needed)[:m - len(idx)]]))
+
+
+def plan_chunks(needed, m: int):
+    """``[(idx, keep)]``: m-row sub-batches whose gradients sum to the whole batch's.
+
+    Every needed run is kept (``keep`` 1) in exactly one of them; the rest of each is padding
+    (``keep`` 0): first runs with no derivative, then, where those run out, needed runs that
+    another sub-batch keeps. One sub-batch when the needed runs fit (:func:`plan_rows`'s rows).
+    """
+    needed = np.asarray(needed, bool)
+    n = len(needed)
+    own = np.flatnonzero(needed)
+    parts = [own[i:i + m] for i in range(0, len(own), m)] or [own]
+    out = []
+    for part in parts:
+        mine = np.zeros(n, bool)
+        mine[part] = True
+        pad = np.concatenate([np.flatnonzero(~needed), np.flatnonzero(needed & ~mine)])[:m - len(part)]
+        idx = np.concatenate([part, pad])
+        order = np.argsort(idx, kind="stable")
+        out.append((idx[order], mine[idx][order].astype(np.float64)))
+    return out
 
 
 GRAD_COST_REPEATS = 3
@@ -757,32 +836,45 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
 
     # method gradient with a CVaR: each gradient from the runs that have a derivative
     # (tail_gradient), planned from the forward pass at the same point, which the method
-    # always evaluates first; the whole batch's program is compiled only if a plan fails.
-    # With the pathwise fallback a second field (alt): the plain gradient, compiled on first use.
+    # always evaluates first; a step whose needed runs do not fit sums several sub-batches'
+    # gradients (plan_chunks). With the pathwise fallback a second field (alt): the plain
+    # gradient. One gradient program serves both fields: the stability analysis is a program
+    # of its own (make_direction) whose output the informed field passes in, and the pathwise
+    # field passes no_direction. Each compiled on first need.
     fields = ([False, True] if _pathwise_fallback(cfg) else [False]) if gradient_based else []
     informed_of = {False: _stability_informed(cfg), True: False}
-    progs, m_rows, sub0 = {}, None, None
-    for alt in fields:
-        tail = tail_gradient(spec, cfg, config, n_train, informed_of[alt]) if cfg.method == "gradient" else None
-        full = later(jax.jit(_grad_fn(spec, cfg, config, informed_of[alt])), jnp.asarray(phi0, dtype), train,
-                     jnp.int32(n_steps))
-        sub = None
+    any_informed = any(informed_of[a] for a in fields)
+    tail = tail_gradient(spec, cfg, config, n_train, False) if cfg.method == "gradient" else None
+    m_rows, sub0, grad_prog, dir_prog = None, None, None, None
+    k_gains = len(phi0)
+    if gradient_based:
         if tail is not None:
             m_rows = tail[0]
             sub0 = (_gather(train, np.arange(m_rows)), jnp.zeros(m_rows, bool))  # a sub-batch of the program's shape
-            sub = later(jax.jit(tail[1]), jnp.asarray(phi0, dtype), *sub0, jnp.int32(n_steps))
-        progs[alt] = {"sub": sub, "full": full}
-    if gradient_based:  # the first field's program the steps use, compiled now
-        first = progs[False]["sub"] or progs[False]["full"]
-        first()
+            shape_batch, rows = sub0[0], m_rows
+            example = (jnp.asarray(phi0, dtype), *sub0, jnp.int32(n_steps), jnp.ones(m_rows, dtype))
+            fn = tail[1]
+        else:
+            shape_batch, rows = train, n_train
+            example = (jnp.asarray(phi0, dtype), train, jnp.int32(n_steps))
+            fn = _grad_fn(spec, cfg, config, False)
+        if any_informed:
+            dir_prog = later(jax.jit(make_direction(spec, cfg, config)), jnp.asarray(phi0, dtype), shape_batch)
+            grad_prog = later(jax.jit(fn), *example, no_direction(rows, k_gains, dtype))
+        else:
+            grad_prog = later(jax.jit(fn), *example)
+        if any_informed and informed_of[False]:
+            dir_prog()
+        grad_prog()  # the programs the steps use, compiled now
     compile_s = time.perf_counter() - t0
-    mem = {"step_bytes": _memory(first()) if gradient_based else None, "forward_bytes": _memory(fwd_train_c)}
+    mem = {"step_bytes": max(_memory(grad_prog()) or 0, _memory(dir_prog()) or 0) if dir_prog else
+           (_memory(grad_prog()) if gradient_based else None), "forward_bytes": _memory(fwd_train_c)}
     seen = {}  # phi bytes -> (loss, needed runs, tail runs) of recent forward passes
     tail_stats = {"gradients_from_tail": 0, "gradients_whole_batch": 0}
-    has_tail = gradient_based and progs[False]["sub"] is not None
+    has_tail = gradient_based and tail is not None
 
     def remember(phi, v, needed, tail_rows):
-        if len(seen) > 16:
+        if len(seen) > 64:  # as long as optimisers.Problem remembers a loss, so a gradient there plans from it
             seen.pop(next(iter(seen)))
         seen[np.asarray(phi, float).tobytes()] = (float(v), np.asarray(needed), np.asarray(tail_rows))
 
@@ -811,25 +903,42 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
             return [float(v) for v in vs]
 
     def plan(phi):
+        """(loss, [(idx, keep)]) from the forward pass at phi, or None where none was kept."""
         hit = seen.get(np.asarray(phi, float).tobytes()) if has_tail else None
-        idx = plan_rows(hit[1], m_rows) if hit is not None else None
-        return (hit, idx) if idx is not None else None
+        return (hit[0], hit[2], plan_chunks(hit[1], m_rows)) if hit is not None else None
 
     def grad_cost_of(phi, alt=False):
-        return nominal_grad_cost(cfg, informed_of[alt]) * (m_rows / n_train if plan(phi) is not None else 1.0)
+        pl = plan(phi)
+        if pl is None:  # a forward pass to plan from, and at worst every sub-batch
+            return 1.0 + nominal_grad_cost(cfg, informed_of[alt]) * math.ceil(n_train / m_rows) * m_rows / n_train
+        return nominal_grad_cost(cfg, informed_of[alt]) * len(pl[2]) * m_rows / n_train
+
+    def gradient_of(phi, batch, alt, *args):
+        """The field's gradient program on ``batch`` (the informed field: its direction first)."""
+        ph = jnp.asarray(phi, dtype)
+        if not any_informed:
+            return grad_prog()(ph, batch, *args)
+        return field_gradient(lambda *a: grad_prog()(*a), lambda *a: dir_prog()(*a), informed_of[alt], k_gains,
+                              dtype)(ph, batch, *args)
 
     def field(alt):
         def fg_train(phi, window):
             w = jnp.int32(n_steps if window is None else window)
+            if not has_tail:
+                v, g = gradient_of(phi, train, alt, w)
+                tail_stats["gradients_whole_batch"] += 1
+                return float(v), np.asarray(g)
             pl = plan(phi)
-            if pl is not None:
-                (v, _, tail_rows), idx = pl
-                g = progs[alt]["sub"]()(jnp.asarray(phi, dtype), _gather(train, idx), jnp.asarray(tail_rows[idx]), w)
-                tail_stats["gradients_from_tail"] += 1
-                return v, np.asarray(g)
-            v, g = progs[alt]["full"]()(jnp.asarray(phi, dtype), train, w)
-            tail_stats["gradients_whole_batch"] += 1
-            return float(v), np.asarray(g)
+            if pl is None:
+                f_train(phi)  # not kept (evicted): plan from a fresh forward pass
+                pl = plan(phi)
+            v, tail_rows, chunks = pl
+            g = 0.0
+            for idx, keep in chunks:
+                g = g + np.asarray(gradient_of(phi, _gather(train, idx), alt, jnp.asarray(tail_rows[idx]), w,
+                                               jnp.asarray(keep, dtype)))
+            tail_stats["gradients_from_tail" if len(chunks) == 1 else "gradients_whole_batch"] += 1
+            return v, g
         return fg_train
 
     def f_val(phi):
@@ -847,9 +956,9 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
         def fwd():
             fwd_train_c(jnp.asarray(phi0, dtype), train)[0].block_until_ready()
 
-        def grad():
-            jax.block_until_ready(first()(jnp.asarray(phi0, dtype), *(sub0 if has_tail else (train,)),
-                                          jnp.int32(n_steps)))
+        def grad():  # the first field's gradient, its direction included
+            args = (*sub0[1:], jnp.int32(n_steps), jnp.ones(m_rows, dtype)) if has_tail else (jnp.int32(n_steps),)
+            jax.block_until_ready(gradient_of(phi0, sub0[0] if has_tail else train, False, *args))
 
         grad_cost_measured = _price_ratio(grad, fwd)
     start_train, start_val = aux_of(phi0, "train"), aux_of(phi0, "val")
@@ -873,7 +982,7 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
         max_evals = cfg.steps * nominal_grad_cost(cfg) + 1
     problem = optimisers.Problem(
         f=f_train, fg=field(False) if gradient_based else None, lo=lo, hi=hi, phi0=phi0, f_many=f_many,
-        fg_alt=field(True) if True in progs else None,
+        fg_alt=field(True) if True in fields else None,
         grad_cost=nominal_grad_cost(cfg), grad_cost_alt=nominal_grad_cost(cfg, False), runs=n_train,
         grad_cost_of=grad_cost_of if has_tail else None,
         starts=[np.log([g[n] for n in cfg.gains]) for _, g in cfg.starts],
@@ -926,7 +1035,7 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
         "gradients": problem.n_gradient, "grad_cost_nominal": problem.grad_cost if gradient_based else None,
         "gradient_rows": m_rows if has_tail else (n_train if gradient_based else None),
         **(tail_stats if has_tail else {}),
-        **({"gradients_pathwise": problem.n_gradient_alt} if True in progs else {}),
+        **({"gradients_pathwise": problem.n_gradient_alt} if True in fields else {}),
         # what the budget charges for the program grad_cost_measured times: set them side by side
         # (w/FC's reverse-mode tail gradient on robust_wfc costs about 2.4 times its charge)
         "grad_cost_measured": grad_cost_measured,
