@@ -60,6 +60,7 @@ from __future__ import annotations
 import datetime
 import json
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -782,6 +783,22 @@ def _accuracy_after(spec: Spec, ctrl: str, gains, log=None) -> dict | None:
     return rec
 
 
+def _compile_together(getters):
+    """Call each lazy compile of ``getters`` at once, one thread each, up to the cores this
+    process may use: XLA compiles a program on about one core, and the GIL is released while
+    it does (tracing still takes turns)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if cores < 2 or len(getters) < 2:
+        for g in getters:
+            g()
+        return
+    with ThreadPoolExecutor(max_workers=min(cores, len(getters))) as pool:
+        for f in [pool.submit(g) for g in getters]:
+            f.result()
+
+
 def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print, quiet: bool = False) -> dict:
     """Tune with ``cfg.method``, keep the best training incumbent, validate it on held-out plants;
     write gains.json, history.parquet and summary.json to ``out_dir``.
@@ -812,8 +829,6 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
     phi0 = np.log([cfg.init[n] for n in cfg.gains])
 
     t0 = time.perf_counter()
-    fwd_train_c = jax.jit(f_loss).lower(jnp.asarray(phi0, dtype), train).compile()
-    fwd_val_c = jax.jit(f_loss).lower(jnp.asarray(phi0, dtype), val).compile()
     grad_cost_measured, compile_s = None, 0.0
     n_steps = spec.n_steps
     problem = None
@@ -834,13 +849,22 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
             return box[0]
         return get
 
+    fwd_train = later(jax.jit(f_loss), jnp.asarray(phi0, dtype), train)
+    fwd_val = later(jax.jit(f_loss), jnp.asarray(phi0, dtype), val)
+    many = None
+    if cfg.batch_trials and cfg.method in ("gradient", "cmaes"):
+        # the line search's likely trials in one pass (optimisers.Problem.prefetch): the same
+        # loss on TRIALS copies of the batch, one point each
+        many = later(jax.jit(jax.vmap(f_loss, in_axes=(0, None))),
+                     jnp.zeros((optimisers.TRIALS, len(phi0)), dtype), train)
+
     # method gradient with a CVaR: each gradient from the runs that have a derivative
     # (tail_gradient), planned from the forward pass at the same point, which the method
     # always evaluates first; a step whose needed runs do not fit sums several sub-batches'
     # gradients (plan_chunks). With the pathwise fallback a second field (alt): the plain
     # gradient. One gradient program serves both fields: the stability analysis is a program
     # of its own (make_direction) whose output the informed field passes in, and the pathwise
-    # field passes no_direction. Each compiled on first need.
+    # field passes no_direction.
     fields = ([False, True] if _pathwise_fallback(cfg) else [False]) if gradient_based else []
     informed_of = {False: _stability_informed(cfg), True: False}
     any_informed = any(informed_of[a] for a in fields)
@@ -863,10 +887,12 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
             grad_prog = later(jax.jit(fn), *example, no_direction(rows, k_gains, dtype))
         else:
             grad_prog = later(jax.jit(fn), *example)
-        if any_informed and informed_of[False]:
-            dir_prog()
-        grad_prog()  # the programs the steps use, compiled now
+    # every program compiled now, side by side: XLA compiles one program on about one core
+    # (a tune_wfc run used 1.2 cores while it compiled), and the gradient program alone takes
+    # about a minute (benchmarks/RESULTS.md, session 30)
+    _compile_together([g for g in (grad_prog, dir_prog, fwd_train, fwd_val, many) if g is not None])
     compile_s = time.perf_counter() - t0
+    fwd_train_c, fwd_val_c = fwd_train(), fwd_val()
     mem = {"step_bytes": max(_memory(grad_prog()) or 0, _memory(dir_prog()) or 0) if dir_prog else
            (_memory(grad_prog()) if gradient_based else None), "forward_bytes": _memory(fwd_train_c)}
     seen = {}  # phi bytes -> (loss, needed runs, tail runs) of recent forward passes
@@ -885,13 +911,8 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
         return float(v)
 
     f_many = None
-    if cfg.batch_trials and cfg.method in ("gradient", "cmaes"):
-        # the line search's likely trials in one pass (optimisers.Problem.prefetch): the same
-        # loss on TRIALS copies of the batch, one point each, compiled now like every program
-        t = time.perf_counter()
-        many_c = jax.jit(jax.vmap(f_loss, in_axes=(0, None))).lower(
-            jnp.zeros((optimisers.TRIALS, len(phi0)), dtype), train).compile()
-        compile_s += time.perf_counter() - t
+    if many is not None:
+        many_c = many()
 
         def f_many(phis):
             vs, aux = many_c(jnp.asarray(phis, dtype), train)
