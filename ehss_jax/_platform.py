@@ -61,6 +61,11 @@ def _backends_started() -> bool:
         return True
 
 
+def usable_cores() -> int:
+    """The CPU cores this process may run on (its affinity where the OS reports one)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
 ADDED: list[str] = []
 
 SMALL_LOOP_BYTES = 100_000_000  # above a 2560-row float32 block's closed-loop body (between 1e6 and 1e7 bytes)
@@ -80,7 +85,7 @@ def configure_cpu() -> list[str]:
     flags = os.environ.get("XLA_FLAGS", "")
     added = []
     if "xla_force_host_platform_device_count" not in flags:
-        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        n = usable_cores()
         if n > 1:
             added.append(f"--xla_force_host_platform_device_count={n}")
     if "xla_cpu_prefer_vector_width" not in flags and _has_avx512():

@@ -60,7 +60,6 @@ from __future__ import annotations
 import datetime
 import json
 import math
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -70,6 +69,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from .._platform import usable_cores
 from .._version import __version__
 from .gains import write_gains_file
 from ..model.params import FIELDS, GAINS_TYPES, SimConfig, suggest
@@ -685,9 +685,8 @@ def tail_gradient(spec: Spec, cfg: TuneConfig, config: SimConfig, n: int, stabil
     stability = _stability_informed(cfg) if stability is None else stability
 
     def fg(phi, sub, tail, window, keep=None, direction=None):
-        contrib = _contributions_of(runs, cfg, stability if direction is None else direction, n, sub, window, tail)
-        if keep is not None:
-            contrib = (lambda c: lambda ph: c(ph) * keep)(contrib)
+        share = _contributions_of(runs, cfg, stability if direction is None else direction, n, sub, window, tail)
+        contrib = share if keep is None else (lambda ph: share(ph) * keep)
         return _capped_gradient(contrib, phi, m, cfg, _cap(cfg))[1]
     return m, fg
 
@@ -789,7 +788,7 @@ def _compile_together(getters):
     it does (tracing still takes turns)."""
     from concurrent.futures import ThreadPoolExecutor
 
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    cores = usable_cores()
     if cores < 2 or len(getters) < 2:
         for g in getters:
             g()
