@@ -352,9 +352,11 @@ def certified_rates(n=4096, duration=5.0, precisions=("float32", "float64")):
             spec = table_spec(paper(), SimConfig(duration=duration, precision=prec), substeps="auto", controllers=[ctrl])
             nom = accuracy.choose_substeps(spec)
             for label, rec in (("nominal plant", nom), ("monte_carlo.toml box", mc_rec)):
-                r = engine_rate(ctrl, n, prec, duration, substeps=rec["substeps"])
+                # each controller's own count, as a sweep runs its rows (the record's "substeps" is the largest)
+                count = rec["substeps_by_controller"][ctrl]
+                r = engine_rate(ctrl, n, prec, duration, substeps=count)
                 r10 = engine_rate(ctrl, n, prec, duration, substeps=10)
-                rows.append({"controller": ctrl, "precision": prec, "probes": label, "substeps": rec["substeps"],
+                rows.append({"controller": ctrl, "precision": prec, "probes": label, "substeps": count,
                              "certified": rec["certified"], "max_dev_um": rec["max_dev_um"][ctrl],
                              "ill": rec["n_ill_conditioned"][ctrl], "n_probes": rec["n_probes"][ctrl],
                              "loops_s": r["variations_s"], "substeps_s": r["substeps_s"], "loops_s_10": r10["variations_s"],
