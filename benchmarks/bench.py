@@ -357,7 +357,7 @@ def certified_rates(n=4096, duration=5.0, precisions=("float32", "float64")):
                 r = engine_rate(ctrl, n, prec, duration, substeps=count)
                 r10 = engine_rate(ctrl, n, prec, duration, substeps=10)
                 rows.append({"controller": ctrl, "precision": prec, "probes": label, "substeps": count,
-                             "certified": rec["certified"], "max_dev_um": rec["max_dev_um"][ctrl],
+                             "certified": rec["certified_by_controller"][ctrl], "max_dev_um": rec["max_dev_um"][ctrl],
                              "ill": rec["n_ill_conditioned"][ctrl], "n_probes": rec["n_probes"][ctrl],
                              "loops_s": r["variations_s"], "substeps_s": r["substeps_s"], "loops_s_10": r10["variations_s"],
                              "check_s": mc_s if label != "nominal plant" else nom["seconds"]})
