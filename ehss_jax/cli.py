@@ -326,12 +326,23 @@ def _accuracy_line(acc: dict) -> str:
             verdict += f" and on the held-out rows (share beyond at most {100 * acc['holdout_share']:g} %)"
     else:
         failed = [c for c, ok in acc.get("certified_by_controller", {}).items() if not ok]
-        verdict = (f"NOT certified{' for ' + ', '.join(failed) if failed else ''}: "
-                   f"no count up to {acc['substeps']} met it"
-                   + (f" on the probes and the held-out rows (share beyond at most {100 * acc['holdout_share']:g} %)"
-                      if held and acc.get("holdout_share") is not None else ""))
-    line = (f"substeps auto: {counts} ({verdict}; largest position deviation from {acc['reference_factor']}x "
-            f"substeps {worst:.3g} um, tolerance {acc['tolerance_um']:g} um, {probes} probes, {ill} ill-conditioned "
+        beyond = acc.get("n_resolved_beyond") or {}
+        slow = [c for c in failed if beyond.get(c)]
+        searched = [c for c in failed if not beyond.get(c)]
+        reasons = []
+        if searched:
+            reasons.append(f"for {', '.join(searched)} no count up to {acc['substeps']} met it"
+                           + (f" on the probes and the held-out rows (share beyond at most "
+                              f"{100 * acc['holdout_share']:g} %)" if held and acc.get("holdout_share") is not None else ""))
+        if slow:
+            far = max(acc["resolved_beyond_max_um"][c] or 0.0 for c in slow)
+            reasons.append(f"for {', '.join(slow)}, {sum(beyond[c] for c in slow)} probes converge too slowly for "
+                           f"their {acc['reference_factor']}x references to judge them and lie beyond the tolerance "
+                           f"(largest {far:.3g} um from float64 references at "
+                           f"{max(acc['deep_substeps'][c] for c in slow)} substeps)")
+        verdict = "NOT certified: " + "; ".join(reasons) if reasons else "NOT certified"
+    line = (f"substeps auto: {counts} ({verdict}; largest position deviation from the references {worst:.3g} um, "
+            f"tolerance {acc['tolerance_um']:g} um, {probes} probes, {ill} ill-conditioned "
             f"and {unstable} unstable left out, {acc['seconds']:.1f} s)")
     later = sum((acc.get("n_left_out_beyond") or {}).values())
     if later:

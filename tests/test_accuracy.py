@@ -364,7 +364,9 @@ def test_held_out_rows_catch_what_the_probes_pass_and_holdout_share_raises_the_c
     rec = accuracy.choose_substeps(spec)
     n = rec["substeps_by_controller"]["pid"]
     v = rec["held_out"]["pid"]
-    assert rec["certified"] and v["substeps"] == n and v["rows"] == 31 and v["beyond_tolerance"] >= 1
+    # not certified: probes its 8n references could not judge converge, and lie beyond 1 um
+    assert not rec["certified"] and rec["n_resolved_beyond"]["pid"] >= 1
+    assert v["substeps"] == n and v["rows"] == 31 and v["beyond_tolerance"] >= 1
     held = accuracy.holdout_rows(spec, accuracy.probe_rows(spec))["pid"]
 
     def beyond(count):
@@ -377,21 +379,69 @@ def test_held_out_rows_catch_what_the_probes_pass_and_holdout_share_raises_the_c
 
     # the record's count of rows beyond (no row of this clean, 3 s box is ill-conditioned or unstable)
     assert v["ill_conditioned"] == 0 and v["unstable"] == 0 and beyond(n) == v["beyond_tolerance"]
-    # probes left out at a smaller count whose references agree at n, and lie beyond: reported
-    later = [q for q in rec["probes"] if q["left_out_beyond"]]
-    assert len(later) == rec["n_left_out_beyond"]["pid"] >= 1 and all(q["ill_conditioned"] for q in later)
-    assert any(q["probe"].startswith("design row ") for q in later)  # measured: design row 2 (13 um) and a corner
-    for q in later:
-        if q["probe"].startswith("design row "):  # a design row: the single-run path can check it
-            r = int(q["probe"].split()[2].rstrip(","))
-            ref = _y(spec, 8 * n, row=r)
-            assert 1e6 * np.max(np.abs(_y(spec, n, row=r) - ref)) > 1.0
-            assert 1e6 * np.max(np.abs(_y(spec, 8 * n + 1, row=r) - ref)) <= 0.25 * spec.tolerance_um
+    # the probes left out by their 8n references are judged again against 128 and 129 substeps
+    left = [q for q in rec["probes"] if q["deep_spread_um"] is not None]
+    resolved = [q for q in left if q["resolved"]]
+    assert rec["deep_substeps"]["pid"] == 128 and rec["n_resolved"]["pid"] == len(resolved) >= 1
+    assert rec["n_ill_conditioned"]["pid"] == len(left) - len(resolved) == sum(q["ill_conditioned"] for q in left)
+    assert rec["max_dev_um"]["pid"] == pytest.approx(max(q["deep_dev_um"] for q in resolved))
+    design = [q for q in resolved if q["probe"].startswith("design row ")]
+    assert any(q["resolved_beyond"] for q in design)  # measured: design row 2, 13.5 um (and 4 corners)
+    for q in design:  # a design row: the single-run path can check it
+        r = int(q["probe"].split()[2].rstrip(","))
+        ref = _y(spec, 128, row=r)
+        assert 1e6 * np.max(np.abs(_y(spec, 129, row=r) - ref)) <= 0.25 * spec.tolerance_um
+        dev = 1e6 * np.max(np.abs(_y(spec, n, row=r) - ref))
+        assert dev == pytest.approx(q["deep_dev_um"], rel=1e-2) and (dev > 1.0) == q["resolved_beyond"]
+        # why the check's first stage left it out: its 8n and 8n + 1 references disagree (at some count up to n)
+        assert any(1e6 * np.max(np.abs(_y(spec, 8 * k + 1, row=r) - _y(spec, 8 * k, row=r))) > 0.25
+                   for k in range(1, n + 1))
     # asked for a share of at most 15 %, the check goes on to a count whose held-out bound meets it
     strict = parse_spec(WIDE.replace("holdout_rows = 32", "holdout_rows = 32\nholdout_share = 0.15"))
     rec2 = accuracy.choose_substeps(strict)
     n2 = rec2["substeps_by_controller"]["pid"]
     v2 = rec2["held_out"]["pid"]
-    assert n2 > n and rec2["certified"] and v2["substeps"] == n2 and v2["share_beyond_upper"] <= 0.15
+    assert n2 > n and v2["substeps"] == n2 and v2["share_beyond_upper"] <= 0.15
+    assert rec2["certified"] == (rec2["n_resolved_beyond"]["pid"] == 0)
     assert accuracy.share_upper(v["beyond_tolerance"], v["well_conditioned"]) > 0.15  # why n did not do
     assert beyond(n2) == v2["beyond_tolerance"] < v["beyond_tolerance"]
+
+
+def test_deep_references_resolve_a_slowly_converging_probe_and_keep_a_chaotic_one_out(monkeypatch):
+    """The check's rule on three synthetic probes whose errors are known in closed form (the
+    engine is replaced by them): one converges fast (0.1 um at 1 substep), one at first order
+    (e(k) = 300 um / k: its 8- and 9-substep references differ by 4.2 um, so the first stage
+    leaves it out, while 128 and 129 differ by 0.018 um), one is chaotic (every count another
+    trajectory). One substep passes the first; the deep pair resolves the second, 300 um x
+    (1 - 1/128) from its 128-substep reference, so the count is not certified; the third stays
+    ill-conditioned."""
+    t = np.linspace(0.0, 1.0, 64)
+
+    def y(vid, k):
+        if vid == 0:
+            return 1e-3 * np.sin(t) + 1e-7 * k ** -4.0 * t
+        if vid == 1:
+            return 1e-3 * np.sin(t) + 3e-4 / k * t
+        return 1e-3 * np.sin(t + np.random.default_rng(k).normal())
+
+    def fake_run(spec, ctrl, cols, n, devices, exact=False):
+        ids = np.asarray(cols["variation_id"])
+        return np.stack([y(int(v), n) for v in ids]), np.zeros(len(ids), bool)
+
+    spec = parse_spec(STIFF)
+    cols = {"variation_id": np.arange(3)}
+    monkeypatch.setattr(accuracy, "probe_rows", lambda spec, worst=None: {"bsc": (cols, ["fast", "slow", "chaotic"])})
+    monkeypatch.setattr(accuracy, "holdout_rows", lambda spec, probes, n=None: {"bsc": {}})
+    monkeypatch.setattr(accuracy, "_run", fake_run)
+    rec = accuracy.choose_substeps(spec)
+    want = 1e6 * 3e-4 * (1 - 1 / 128)
+    assert rec["substeps"] == 1 and not rec["certified"] and rec["deep_substeps"]["bsc"] == 128
+    assert rec["n_resolved"]["bsc"] == rec["n_resolved_beyond"]["bsc"] == rec["n_ill_conditioned"]["bsc"] == 1
+    assert rec["resolved_beyond_max_um"]["bsc"] == pytest.approx(want) == rec["max_dev_um"]["bsc"]
+    by = {q["probe"]: q for q in rec["probes"]}
+    assert by["fast"]["deep_dev_um"] is None and by["fast"]["dev_um"] == pytest.approx(0.1 * (1 - 8 ** -4.0))
+    assert by["slow"]["resolved_beyond"] and not by["slow"]["ill_conditioned"]
+    assert by["slow"]["deep_spread_um"] == pytest.approx(1e6 * 3e-4 * (1 / 128 - 1 / 129))
+    assert by["chaotic"]["ill_conditioned"] and not by["chaotic"]["resolved"]
+    line = cli._accuracy_line(rec)
+    assert "NOT certified: for bsc, 1 probes converge too slowly" in line and "298 um" in line

@@ -25,27 +25,36 @@ What the check assumes, and how it guards against being fooled:
   persistent perturbation of the dynamics far below the candidate's own error (the
   scheme's error at 8n is about 8^-4 of that at n). When the two references differ by
   more than ``REF_MARGIN`` times the tolerance, the reference cannot certify that
-  tolerance, and the probe is ill-conditioned: it is reported and left out of the
-  decision (no count would pass it, and its metrics are not to be trusted at any count).
+  tolerance, and the probe is ill-conditioned: it is left out of the decision (no count
+  would pass it against that reference) until the deep check below judges it again.
   Once found ill-conditioned (or unstable), a probe stays out for the larger counts:
   near the edge of chaos the two references agree at one count and not at the next. A 10 nm nudge of the initial position is not enough of a test: it decays in
   a sticking phase, while the integration error persists (tried: it let through probes
   whose references then differed by millimetres).
 
-  Known limitation: the test cannot tell an ill-conditioned probe from a probe whose 8n
-  reference is itself inaccurate by more than a quarter of the tolerance, which happens
-  at small n on the stiff corners of a wide box, where the scheme converges at first
-  order (pressure clipping, valve and stick-slip events). Such a corner is then left out
-  as ill-conditioned at n = 1 and stays out. On sweeps/monte_carlo.toml this is how 3
-  substeps pass; the resume check, which starts at the dataset's 3, keeps the corners in
-  and reports 36 um for BSC. Comparing the reference spread with the candidate's own
-  deviation instead (a ratio test) was tried and let chaotic probes in whenever their
-  spread happened to be small against a millimetre deviation. A sound test needs the
-  convergence pattern over several counts (a well-conditioned probe's deviation falls as
-  n^-p, a chaotic one's does not). What the sticky exclusion costs is reported: the probes
-  left out at a smaller count whose references agree at the chosen one and which lie beyond
-  the tolerance there (``n_left_out_beyond``; on sweeps/monte_carlo.toml 4 of BSC's at 3
-  substeps, by up to 97 um).
+  That test cannot tell an ill-conditioned probe from one whose 8n reference is itself
+  inaccurate by more than a quarter of the tolerance, which happens at small n on the
+  corners of a wide box: stick-slip and saturation events converge at first order, so
+  their 8n and 8n + 1 references differ by about e(n) / (8 * 8n) even in float64. Once the
+  count is chosen, every probe left out as ill-conditioned is therefore judged again
+  against a float64 pair at D and D + 1 substeps (D = ``DEEP_SUBSTEPS``, at least 2 * 8n):
+  where those two agree within ``REF_MARGIN`` times the tolerance the probe converges and
+  is *resolved*. Its deviation is then taken from the deep reference (in float32 it
+  includes the probe's own rounding, as the dataset's rows do), and a resolved probe
+  beyond the tolerance makes its controller's count not certified. Only the probes whose
+  deep references also differ stay ill-conditioned. The check does not raise the count for
+  the resolved probes beyond: they converge at first order, where 1 um would take hundreds
+  of substeps. Measured on sweeps/monte_carlo.toml (benchmarks/RESULTS.md, session 32):
+  at PID 2, BSC 3 and w/FC 4 substeps the old rule left 16, 19 and 19 probes out; 10, 17
+  and 19 of them converge, 8, 14 and 12 lie beyond 1 um, by up to 1412, 767 and 715 um (the
+  least-damped corners: 658, 225, 85, 35 and 16 um at 3, 6, 12, 24 and 48 BSC substeps in
+  float64), and 6, 2 and 0 stay ill-conditioned. Their RMSEs move far less (BSC's
+  least-damped corners: 0.05 to 3.7 um between 3 and 384 substeps). Comparing the
+  reference spread with the candidate's own deviation (a ratio test) was tried instead and
+  let chaotic probes in whenever their spread happened to be small against a millimetre
+  deviation. ``n_left_out_beyond`` still counts the probes left out at a smaller count whose
+  8n references agree at the chosen one and lie beyond the tolerance, where the deep check
+  did not resolve them.
 * **Divergence.** A probe that diverges at 8n is an unstable plant (reported, left
   out); one that diverges at n only fails the candidate.
 
@@ -63,7 +72,8 @@ What the check assumes, and how it guards against being fooled:
   also bring the bound to at most that share, or the next count is tried. In float32 the
   8n + 1 reference drifts from the 8n one by rounding, more at larger counts, so a larger
   count leaves more rows out as ill-conditioned (PID: 60 of 512 at 2, 350 at 8): the share is
-  of the rows the check can judge.
+  of the rows the check can judge. The held-out rows left out are not judged again by the
+  deep pair (it would cost about a third of the check per 20 rows); their count is reported.
 
 A probe set that no candidate up to ``CANDIDATES[-1]`` (or the spec's ``substeps_max``)
 satisfies gives that largest count with ``certified = False``; the sweep says so and
@@ -91,6 +101,7 @@ N_DESIGN_ROWS = 16
 N_WORST = 8
 HOLDOUT_CONFIDENCE = 0.95
 REF_MARGIN = 0.25  # a reference certifies a tolerance only when its own spread is within this share of it
+DEEP_SUBSTEPS = 128  # the float64 pair (128 and 129 substeps) that re-judges the probes left out (docstring)
 
 # For the directed corners: the end of each parameter's range that makes the plant stiffer
 # (+1: high end, -1: low end). Parameters not named take their high end.
@@ -266,17 +277,20 @@ def worst_rows(out_dir, spec, k: int = N_WORST) -> dict | None:
     return out
 
 
-def _run(spec, ctrl, cols, n_sub, devices):
+def _run(spec, ctrl, cols, n_sub, devices, exact=False):
     """(y trajectories, diverged) of probe rows at n_sub substeps."""
-    return _run_full(spec, ctrl, cols, n_sub, devices)[:2]
+    return _run_full(spec, ctrl, cols, n_sub, devices, exact)[:2]
 
 
-def _run_full(spec, ctrl, cols, n_sub, devices):
-    """(y trajectories, diverged, RMSE [mm]) of probe rows at n_sub substeps."""
+def _run_full(spec, ctrl, cols, n_sub, devices, exact=False):
+    """(y trajectories, diverged, RMSE [mm]) of probe rows at n_sub substeps.
+
+    ``exact``: blocks of exactly the rows per device (up to ``PROBE_BLOCK``), for a program
+    compiled once anyway, rather than the power of two that other calls share."""
     dtype = np.float64 if spec.precision == "float64" else np.float32
     n = len(cols["variation_id"])
     per_device = -(-n // len(devices or jax.local_devices()))
-    block = min(PROBE_BLOCK, 1 << max(0, per_device - 1).bit_length())  # 5 table rows: 8, not 32
+    block = min(PROBE_BLOCK, per_device if exact else 1 << max(0, per_device - 1).bit_length())  # 5 table rows: 8, not 32
     pad = (-n) % block
 
     def padded(a):
@@ -405,6 +419,33 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
                         v["share_beyond_upper"] <= share_max:
                     certified[ctrl] = True
                     break
+        # the probes left out as ill-conditioned, judged again against float64 references deep
+        # enough to tell a chaotic loop from one that converges too slowly for its 8n reference
+        left = np.flatnonzero(report[ctrl]["ill"])
+        deep = _deep_check(spec, ctrl, {k: np.asarray(v)[left] for k, v in probes[ctrl][0].items()},
+                           y_at(ctrl, chosen[ctrl])[0][left], chosen[ctrl], tol, devices) if left.size else None
+        r = report[ctrl]
+        r["deep_dev_um"] = np.full(len(r["dev_um"]), np.nan)
+        r["deep_spread_um"] = np.full(len(r["dev_um"]), np.nan)
+        r["resolved"] = np.zeros(len(r["dev_um"]), bool)
+        if deep is not None:
+            r["deep_dev_um"][left], r["deep_spread_um"][left] = deep["dev_um"], deep["spread_um"]
+            r["resolved"][left] = deep["resolved"]
+            r["ill"] = r["ill"] & ~r["resolved"]
+            r["later"] = r["later"] & ~r["resolved"]
+            excluded[ctrl] = r["ill"] | r["unstable"]
+        r["resolved_beyond"] = r["resolved"] & (r["deep_dev_um"] > tol)
+        if r["resolved"].any():
+            worst_dev[ctrl] = max(worst_dev[ctrl], float(r["deep_dev_um"][r["resolved"]].max()))
+        if r["resolved_beyond"].any():
+            certified[ctrl] = False
+        if log and deep is not None:
+            rb = r["resolved_beyond"]
+            log(f"accuracy check: {ctrl}: of {left.size} probes left out, {int(r['resolved'].sum())} converge "
+                f"(float64 references at {deep['substeps']} and {deep['substeps'] + 1} substeps agree within "
+                f"{REF_MARGIN * tol:g} um)" + (f"; {int(rb.sum())} of them lie beyond {tol:g} um at "
+                                               f"{chosen[ctrl]} substeps (largest {float(r['deep_dev_um'][rb].max()):.3g} um)"
+                                               if rb.any() else "") + f"; {int(r['ill'].sum())} stay ill-conditioned")
         for c in list(cache):  # this controller's runs are no longer needed
             if c[0] == ctrl:
                 del cache[c]
@@ -418,12 +459,16 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
                 "dev_um": _json_float(r["dev_um"][i]), "perturbation_spread_um": _json_float(r["spread_um"][i]),
                 "ill_conditioned": bool(r["ill"][i]), "unstable": bool(r["unstable"][i]),
                 "left_out_beyond": bool(r["later"][i]),
+                "deep_dev_um": _json_float(r["deep_dev_um"][i]), "deep_spread_um": _json_float(r["deep_spread_um"][i]),
+                "resolved": bool(r["resolved"][i]), "resolved_beyond": bool(r["resolved_beyond"][i]),
             })
     return {
         "substeps": max(chosen.values()), "substeps_by_controller": chosen,
         "tolerance_um": float(tol), "certified": all(certified.values()), "certified_by_controller": certified,
         "reference_factor": REF_FACTOR,
-        "max_dev_um": {c: _json_float(np.max(np.where(~excluded[c], report[c]["dev_um"], 0.0))) for c in spec.controllers},
+        "max_dev_um": {c: _json_float(max(np.max(np.where(~excluded[c] & ~report[c]["resolved"], report[c]["dev_um"], 0.0)),
+                                          np.max(np.where(report[c]["resolved"], report[c]["deep_dev_um"], 0.0))))
+                       for c in spec.controllers},
         "n_probes": {c: len(probes[c][1]) for c in spec.controllers},
         "n_ill_conditioned": {c: int(report[c]["ill"].sum()) for c in spec.controllers},
         "n_unstable": {c: int(report[c]["unstable"].sum()) for c in spec.controllers},
@@ -431,11 +476,43 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
         "n_left_out_beyond": {c: int(report[c]["later"].sum()) for c in spec.controllers},
         "left_out_beyond_max_um": {c: _json_float(report[c]["dev_um"][report[c]["later"]].max())
                                    if report[c]["later"].any() else None for c in spec.controllers},
+        # left out by the 8n references, then judged against the float64 deep ones (module docstring)
+        "deep_substeps": {c: _deep_count(chosen[c]) for c in spec.controllers},
+        "n_resolved": {c: int(report[c]["resolved"].sum()) for c in spec.controllers},
+        "n_resolved_beyond": {c: int(report[c]["resolved_beyond"].sum()) for c in spec.controllers},
+        "resolved_beyond_max_um": {c: _json_float(report[c]["deep_dev_um"][report[c]["resolved_beyond"]].max())
+                                   if report[c]["resolved_beyond"].any() else None for c in spec.controllers},
         "held_out": {c: verdict.get(c) for c in spec.controllers},
         "holdout_share": share_max,
         "perturbation": f"{REF_FACTOR}n+1 substeps against {REF_FACTOR}n", "sensors": "quantiser and sensor noise off", "seconds": round(time.perf_counter() - t0, 2),
         "probes": probes_out,
     }
+
+
+def _deep_count(n: int) -> int:
+    """The deep references' count for a chosen count n: at least ``DEEP_SUBSTEPS`` and twice 8n."""
+    return max(DEEP_SUBSTEPS, 2 * REF_FACTOR * int(n))
+
+
+def _deep_check(spec, ctrl, cols, y_n, n, tol, devices) -> dict:
+    """Probes left out as ill-conditioned, judged against float64 references at D and D + 1 substeps.
+
+    ``y_n``: their positions at the chosen count n, in the spec's own precision. A probe
+    whose two deep references agree within ``REF_MARGIN * tol`` is resolved: it converges,
+    its 8n reference was merely too coarse (or, in float32, too rounded) to judge it, and
+    its deviation is measured from the deep reference instead. One whose deep references
+    still differ stays ill-conditioned. Float64 is switched on for these runs only
+    (``jax.enable_x64`` as a context: no global state changes), so a float32 sweep's
+    deviation includes its own rounding, as its rows do.
+    """
+    d = _deep_count(n)
+    spec64 = dataclasses.replace(spec, precision="float64")
+    with jax.enable_x64(True):
+        y_d, div_d = _run(spec64, ctrl, cols, d, devices, exact=True)
+        y_p, _ = _run(spec64, ctrl, cols, d + 1, devices, exact=True)
+    spread = _max_dev_um(y_d, y_p)
+    return {"substeps": d, "spread_um": spread, "dev_um": _max_dev_um(y_n, y_d),
+            "resolved": ~np.asarray(div_d, bool) & (spread <= REF_MARGIN * tol)}
 
 
 def _json_float(x) -> float | None:

@@ -488,10 +488,13 @@ def _accuracy_text(acc: dict) -> str:
     tells how far the probes' verdict carries to the rows)."""
     tol = acc.get("tolerance_um")
     worst = max((v for v in (acc.get("max_dev_um") or {}).values() if v is not None), default=0.0)
+    slow = sum((acc.get("n_resolved_beyond") or {}).values())
     text = (f"substeps {substeps_text(acc)}; {'certified' if acc.get('certified') else 'NOT certified'} on "
-            f"{sum((acc.get('n_probes') or {}).values())} probes (largest deviation {worst:.3g} um from "
-            f"{acc.get('reference_factor')}x the substeps, tolerance {tol:g} um, "
-            f"{sum((acc.get('n_ill_conditioned') or {}).values())} ill-conditioned left out)")
+            f"{sum((acc.get('n_probes') or {}).values())} probes (largest deviation {worst:.3g} um, "
+            f"tolerance {tol:g} um, {sum((acc.get('n_ill_conditioned') or {}).values())} ill-conditioned left out"
+            + (f"; {slow} converge too slowly for {acc.get('reference_factor')}x the substeps to judge them and lie "
+               f"beyond the tolerance, by float64 references at {max(acc['deep_substeps'].values())} substeps"
+               if slow else "") + ")")
     held = {c: v for c, v in (acc.get("held_out") or {}).items() if v}
     if held:
         text += "; held-out design rows beyond the tolerance: " + ", ".join(
