@@ -339,7 +339,10 @@ def _accuracy_line(acc: dict) -> str:
             reasons.append(f"for {', '.join(slow)}, {sum(beyond[c] for c in slow)} probes converge too slowly for "
                            f"their {acc['reference_factor']}x references to judge them and lie beyond the tolerance "
                            f"(largest {far:.3g} um from float64 references at "
-                           f"{max(acc['deep_substeps'][c] for c in slow)} substeps)")
+                           f"{max(acc['deep_substeps'][c] for c in slow)} substeps"
+                           + (f"; the resolved probes' RMSEs within {rm:.3g} um of theirs"
+                              if (rm := max((acc.get('resolved_rmse_max_diff_um') or {}).get(c) or 0.0 for c in slow))
+                              else "") + ")")
         verdict = "NOT certified: " + "; ".join(reasons) if reasons else "NOT certified"
     line = (f"substeps auto: {counts} ({verdict}; largest position deviation from the references {worst:.3g} um, "
             f"tolerance {acc['tolerance_um']:g} um, {probes} probes, {ill} ill-conditioned "

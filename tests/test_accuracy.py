@@ -426,13 +426,14 @@ def test_deep_references_resolve_a_slowly_converging_probe_and_keep_a_chaotic_on
 
     def fake_run(spec, ctrl, cols, n, devices, exact=False):
         ids = np.asarray(cols["variation_id"])
-        return np.stack([y(int(v), n) for v in ids]), np.zeros(len(ids), bool)
+        ys = np.stack([y(int(v), n) for v in ids])
+        return ys, np.zeros(len(ids), bool), 1e3 * np.sqrt(np.mean(ys ** 2, axis=1))
 
     spec = parse_spec(STIFF)
     cols = {"variation_id": np.arange(3)}
     monkeypatch.setattr(accuracy, "probe_rows", lambda spec, worst=None: {"bsc": (cols, ["fast", "slow", "chaotic"])})
     monkeypatch.setattr(accuracy, "holdout_rows", lambda spec, probes, n=None: {"bsc": {}})
-    monkeypatch.setattr(accuracy, "_run", fake_run)
+    monkeypatch.setattr(accuracy, "_run_full", fake_run)
     rec = accuracy.choose_substeps(spec)
     want = 1e6 * 3e-4 * (1 - 1 / 128)
     assert rec["substeps"] == 1 and not rec["certified"] and rec["deep_substeps"]["bsc"] == 128
@@ -443,5 +444,8 @@ def test_deep_references_resolve_a_slowly_converging_probe_and_keep_a_chaotic_on
     assert by["slow"]["resolved_beyond"] and not by["slow"]["ill_conditioned"]
     assert by["slow"]["deep_spread_um"] == pytest.approx(1e6 * 3e-4 * (1 / 128 - 1 / 129))
     assert by["chaotic"]["ill_conditioned"] and not by["chaotic"]["resolved"]
+    rms = [1e3 * np.sqrt(np.mean(y(1, k) ** 2)) for k in (1, 128)]  # the slow probe's RMSE [mm] at 1 and 128
+    assert by["slow"]["deep_rmse_diff_um"] == pytest.approx(1e3 * abs(rms[0] - rms[1]))
+    assert rec["resolved_rmse_max_diff_um"]["bsc"] == pytest.approx(1e3 * abs(rms[0] - rms[1]))
     line = cli._accuracy_line(rec)
     assert "NOT certified: for bsc, 1 probes converge too slowly" in line and "298 um" in line

@@ -358,10 +358,13 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
     def held_out_at(ctrl, n):
         return held_out_verdict(spec, ctrl, held[ctrl], n, tol, devices) if held[ctrl] else None
 
-    def y_at(ctrl, n):
+    def run_at(ctrl, n):
         if (ctrl, n) not in cache:
-            cache[ctrl, n] = _run(spec, ctrl, probes[ctrl][0], n, devices)
+            cache[ctrl, n] = _run_full(spec, ctrl, probes[ctrl][0], n, devices)
         return cache[ctrl, n]
+
+    def y_at(ctrl, n):
+        return run_at(ctrl, n)[:2]
 
     # each controller gets its own count: its rows are certified by its own probes, and one
     # controller's stiff design need not slow the others' rows (sweeps/monte_carlo.toml: 2, 6, 3)
@@ -422,14 +425,17 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
         # the probes left out as ill-conditioned, judged again against float64 references deep
         # enough to tell a chaotic loop from one that converges too slowly for its 8n reference
         left = np.flatnonzero(report[ctrl]["ill"])
+        y_c, _, rmse_c = run_at(ctrl, chosen[ctrl])
         deep = _deep_check(spec, ctrl, {k: np.asarray(v)[left] for k, v in probes[ctrl][0].items()},
-                           y_at(ctrl, chosen[ctrl])[0][left], chosen[ctrl], tol, devices) if left.size else None
+                           y_c[left], rmse_c[left], chosen[ctrl], tol, devices) if left.size else None
         r = report[ctrl]
         r["deep_dev_um"] = np.full(len(r["dev_um"]), np.nan)
         r["deep_spread_um"] = np.full(len(r["dev_um"]), np.nan)
+        r["deep_rmse_diff_um"] = np.full(len(r["dev_um"]), np.nan)
         r["resolved"] = np.zeros(len(r["dev_um"]), bool)
         if deep is not None:
             r["deep_dev_um"][left], r["deep_spread_um"][left] = deep["dev_um"], deep["spread_um"]
+            r["deep_rmse_diff_um"][left] = deep["rmse_diff_um"]
             r["resolved"][left] = deep["resolved"]
             r["ill"] = r["ill"] & ~r["resolved"]
             r["later"] = r["later"] & ~r["resolved"]
@@ -445,7 +451,9 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
                 f"(float64 references at {deep['substeps']} and {deep['substeps'] + 1} substeps agree within "
                 f"{REF_MARGIN * tol:g} um)" + (f"; {int(rb.sum())} of them lie beyond {tol:g} um at "
                                                f"{chosen[ctrl]} substeps (largest {float(r['deep_dev_um'][rb].max()):.3g} um)"
-                                               if rb.any() else "") + f"; {int(r['ill'].sum())} stay ill-conditioned")
+                                               if rb.any() else "")
+                + (f", their RMSEs within {float(r['deep_rmse_diff_um'][rb].max()):.3g} um of the deep reference's"
+                   if rb.any() else "") + f"; {int(r['ill'].sum())} stay ill-conditioned")
         for c in list(cache):  # this controller's runs are no longer needed
             if c[0] == ctrl:
                 del cache[c]
@@ -460,6 +468,7 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
                 "ill_conditioned": bool(r["ill"][i]), "unstable": bool(r["unstable"][i]),
                 "left_out_beyond": bool(r["later"][i]),
                 "deep_dev_um": _json_float(r["deep_dev_um"][i]), "deep_spread_um": _json_float(r["deep_spread_um"][i]),
+                "deep_rmse_diff_um": _json_float(r["deep_rmse_diff_um"][i]),
                 "resolved": bool(r["resolved"][i]), "resolved_beyond": bool(r["resolved_beyond"][i]),
             })
     return {
@@ -482,6 +491,9 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
         "n_resolved_beyond": {c: int(report[c]["resolved_beyond"].sum()) for c in spec.controllers},
         "resolved_beyond_max_um": {c: _json_float(report[c]["deep_dev_um"][report[c]["resolved_beyond"]].max())
                                    if report[c]["resolved_beyond"].any() else None for c in spec.controllers},
+        # the metric moves far less than the worst instant of the position (module docstring)
+        "resolved_rmse_max_diff_um": {c: _json_float(report[c]["deep_rmse_diff_um"][report[c]["resolved"]].max())
+                                      if report[c]["resolved"].any() else None for c in spec.controllers},
         "held_out": {c: verdict.get(c) for c in spec.controllers},
         "holdout_share": share_max,
         "perturbation": f"{REF_FACTOR}n+1 substeps against {REF_FACTOR}n", "sensors": "quantiser and sensor noise off", "seconds": round(time.perf_counter() - t0, 2),
@@ -494,10 +506,11 @@ def _deep_count(n: int) -> int:
     return max(DEEP_SUBSTEPS, 2 * REF_FACTOR * int(n))
 
 
-def _deep_check(spec, ctrl, cols, y_n, n, tol, devices) -> dict:
+def _deep_check(spec, ctrl, cols, y_n, rmse_n, n, tol, devices) -> dict:
     """Probes left out as ill-conditioned, judged against float64 references at D and D + 1 substeps.
 
-    ``y_n``: their positions at the chosen count n, in the spec's own precision. A probe
+    ``y_n``, ``rmse_n``: their positions and RMSEs [mm] at the chosen count n, in the spec's
+    own precision. A probe
     whose two deep references agree within ``REF_MARGIN * tol`` is resolved: it converges,
     its 8n reference was merely too coarse (or, in float32, too rounded) to judge it, and
     its deviation is measured from the deep reference instead. One whose deep references
@@ -508,10 +521,11 @@ def _deep_check(spec, ctrl, cols, y_n, n, tol, devices) -> dict:
     d = _deep_count(n)
     spec64 = dataclasses.replace(spec, precision="float64")
     with jax.enable_x64(True):
-        y_d, div_d = _run(spec64, ctrl, cols, d, devices, exact=True)
-        y_p, _ = _run(spec64, ctrl, cols, d + 1, devices, exact=True)
+        y_d, div_d, rmse_d = _run_full(spec64, ctrl, cols, d, devices, exact=True)
+        y_p, _, _ = _run_full(spec64, ctrl, cols, d + 1, devices, exact=True)
     spread = _max_dev_um(y_d, y_p)
     return {"substeps": d, "spread_um": spread, "dev_um": _max_dev_um(y_n, y_d),
+            "rmse_diff_um": 1e3 * np.abs(np.asarray(rmse_n, np.float64) - rmse_d),
             "resolved": ~np.asarray(div_d, bool) & (spread <= REF_MARGIN * tol)}
 
 
