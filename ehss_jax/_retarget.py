@@ -23,19 +23,22 @@ executable came.
 from __future__ import annotations
 
 import io
+import threading
 
 import jax
 import numpy as np
 
 STATS = {"compiled": 0, "loaded": 0, "load_failed": 0, "from_cache": 0}
 _CACHE: dict = {}  # (signature, device id) -> (executable, may serve as a donor)
-_CACHE_HITS = [0]
+_LOCK = threading.Lock()
+_PENDING: dict = {}  # (signature, device id) -> threading.Event set when its executable is in _CACHE
+_HITS = threading.local()  # persistent-cache hits of this thread: JAX reports them in the compiling thread
 _listening = [False]
 
 
 def _on_event(event: str, **_):
     if event == "/jax/compilation_cache/cache_hits":
-        _CACHE_HITS[0] += 1
+        _HITS.n = getattr(_HITS, "n", 0) + 1
 
 
 def _signature(args) -> tuple:
@@ -78,27 +81,45 @@ def executable(jitted, static: tuple, args: tuple, device):
 
     ``static`` are the jitted function's static arguments (hashable), ``args`` its dynamic
     ones, already on ``device``. The first device compiles; the others load its executable.
+
+    Thread-safe: a thread that asks for an executable another thread is compiling waits for
+    it (:func:`compile_ahead` compiles programs on a helper thread while the caller works).
     """
-    if not _listening[0]:  # on first use, not at import: importing the package changes nothing
-        jax.monitoring.register_event_listener(_on_event)
-        _listening[0] = True
+    with _LOCK:
+        if not _listening[0]:  # on first use, not at import: importing the package changes nothing
+            jax.monitoring.register_event_listener(_on_event)
+            _listening[0] = True
     sig = (id(jitted), static, _signature(args))
     key = (sig, device.id)
-    if key in _CACHE:
-        return _CACHE[key][0]
-    donor = next((e for (s, _), (e, ok) in _CACHE.items() if s == sig and ok), None)
-    ex, fresh = None, False
-    if donor is not None:
-        try:
-            ex = _load_onto(donor, device)
-            STATS["loaded"] += 1
-        except Exception:  # a JAX whose internals differ: compile for this device instead
-            STATS["load_failed"] += 1
-            ex = None
-    if ex is None:
-        hits = _CACHE_HITS[0]
-        ex = jitted.lower(*static, *args).compile()
-        fresh = _CACHE_HITS[0] == hits
-        STATS["compiled" if fresh else "from_cache"] += 1
-    _CACHE[key] = (ex, fresh)
+    while True:
+        with _LOCK:
+            if key in _CACHE:
+                return _CACHE[key][0]
+            wait = _PENDING.get(key)
+            if wait is None:
+                _PENDING[key] = threading.Event()
+                break
+        wait.wait()
+    try:
+        with _LOCK:
+            donor = next((e for (s, _), (e, ok) in _CACHE.items() if s == sig and ok), None)
+        ex, fresh, how = None, False, None
+        if donor is not None:
+            try:
+                ex, how = _load_onto(donor, device), "loaded"
+            except Exception:  # a JAX whose internals differ: compile for this device instead
+                with _LOCK:
+                    STATS["load_failed"] += 1
+                ex = None
+        if ex is None:
+            hits = getattr(_HITS, "n", 0)
+            ex = jitted.lower(*static, *args).compile()
+            fresh = getattr(_HITS, "n", 0) == hits
+            how = "compiled" if fresh else "from_cache"
+        with _LOCK:
+            _CACHE[key] = (ex, fresh)
+            STATS[how] += 1
+    finally:
+        with _LOCK:
+            _PENDING.pop(key).set()
     return ex

@@ -346,6 +346,13 @@ def run_blocks(controller, config, batch, sample_ids, scenario_ids, seed, block,
     (for the first device) and loaded onto the others (:mod:`ehss_jax._retarget`).
     """
     devices = jax.local_devices() if devices is None else devices
+    static, blocks = _blocks(controller, config, batch, sample_ids, scenario_ids, seed, block, devices)
+    outs = [_retarget.executable(_block_program, static, args, dev)(*args) for args, dev in blocks]
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *outs)
+
+
+def _blocks(controller, config, batch, sample_ids, scenario_ids, seed, block, devices, first_only=False):
+    """The block program's static arguments and, per block, its placed arguments and device."""
     placements = [jax.sharding.SingleDeviceSharding(d) for d in devices]
     # Cast on the host, as simulate's own cast would (numpy and XLA both round to nearest
     # even, so the rows are bit-identical): a float32 program fed float64 leaves compiles one
@@ -357,13 +364,25 @@ def run_blocks(controller, config, batch, sample_ids, scenario_ids, seed, block,
     if n % block:
         raise ValueError(f"rows ({n}) must be a multiple of block ({block})")
     static = (controller, config._replace(substeps=None))
-    outs = []
-    for j, b0 in enumerate(range(0, n, block)):
+    out = []
+    for j, b0 in enumerate(range(0, block if first_only else n, block)):
         part = jax.tree_util.tree_map(lambda x: x[b0:b0 + block] if x.ndim else x, host)
-        dev = devices[j % len(devices)]
         args = (*jax.device_put(part, placements[j % len(placements)]), seed, np.int32(config.substeps))
-        outs.append(_retarget.executable(_block_program, static, args, dev)(*args))
-    return jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *outs)
+        out.append((args, devices[j % len(devices)]))
+    return static, out
+
+
+def compile_ahead(controller, config, batch, sample_ids, scenario_ids, seed, block, devices=None) -> None:
+    """Compile the block program that :func:`run_blocks` with these arguments will run, now.
+
+    For a helper thread: XLA compiles a program on about one core, so a caller that compiles
+    the next program while the current one computes (or compiles) fills an idle core. A later
+    :func:`run_blocks` finds the executable, or waits for it while it is being compiled.
+    ``config.substeps`` may be any count (it is a runtime value of the program)."""
+    devices = jax.local_devices() if devices is None else devices
+    static, ((args, dev),) = _blocks(controller, config, batch, sample_ids, scenario_ids, seed, block, devices,
+                                     first_only=True)
+    _retarget.executable(_block_program, static, args, dev)
 
 
 @functools.partial(jax.jit, static_argnames=("controller", "config"))

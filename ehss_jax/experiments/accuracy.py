@@ -287,6 +287,14 @@ def _run_full(spec, ctrl, cols, n_sub, devices, exact=False):
 
     ``exact``: blocks of exactly the rows per device (up to ``PROBE_BLOCK``), for a program
     compiled once anyway, rather than the power of two that other calls share."""
+    n = len(cols["variation_id"])
+    res = run_blocks(*_probe_inputs(spec, ctrl, cols, n_sub, devices, exact), devices)
+    y = np.asarray(res.trajectory[:n, :, _Y], dtype=np.float64)
+    return y, np.asarray(res.metrics.diverged[:n]), np.asarray(res.metrics.rmse_mm[:n], dtype=np.float64)
+
+
+def _probe_inputs(spec, ctrl, cols, n_sub, devices, exact=False) -> tuple:
+    """:func:`simulate.run_blocks`'s arguments (less the devices) for probe rows at n_sub substeps."""
     dtype = np.float64 if spec.precision == "float64" else np.float32
     n = len(cols["variation_id"])
     per_device = -(-n // len(devices or jax.local_devices()))
@@ -302,10 +310,19 @@ def _run_full(spec, ctrl, cols, n_sub, devices, exact=False):
     setup = setup_from_columns(params, ctrl)
     batch = (setup.gains(ctrl), setup.params, setup.scenario, setup.model)
     cfg = resolved(spec, n_sub).config()._replace(record_every=1)
-    res = run_blocks(ctrl, cfg, batch, padded(cols["sample_id"]).astype(np.int32),
-                     padded(cols["scenario_index"]).astype(np.int32), spec.seed, block, devices)
-    y = np.asarray(res.trajectory[:n, :, _Y], dtype=np.float64)
-    return y, np.asarray(res.metrics.diverged[:n]), np.asarray(res.metrics.rmse_mm[:n], dtype=np.float64)
+    return (ctrl, cfg, batch, padded(cols["sample_id"]).astype(np.int32),
+            padded(cols["scenario_index"]).astype(np.int32), spec.seed, block)
+
+
+def compile_probes_ahead(spec, controllers, worst: dict | None = None, devices=None) -> None:
+    """Compile the probe programs :func:`choose_substeps` will run for ``controllers`` (a helper
+    thread's job: see :func:`simulate.compile_ahead`)."""
+    from ..simulate import compile_ahead
+
+    devices = jax.local_devices() if devices is None else list(devices)
+    probes = probe_rows(spec, worst)
+    for ctrl in controllers:
+        compile_ahead(*_probe_inputs(spec, ctrl, probes[ctrl][0], 1, devices), devices)
 
 
 def _max_dev_um(a, b):

@@ -86,13 +86,8 @@ def compute_chunk(spec: Spec, chunk: Chunk, samples: np.ndarray, shared: set, de
         values the runs used (cast to the run precision), the metrics (numpy, padding
         dropped) and the recorded trajectories ``(rows, points, len(TRAJ_FIELDS))`` or None.
     """
-    cols = rows(spec, chunk.start, chunk.stop, samples)
+    cols, used, batch = _chunk_inputs(spec, chunk, samples, shared)
     n_real = chunk.stop - chunk.start
-    dtype = np.float64 if spec.precision == "float64" else np.float32
-    params = {k: _pad(v, spec.chunk_size) for k, v in cols.items() if k not in ID_COLUMNS}
-    used = {k: v.astype(dtype) for k, v in params.items()}
-    setup = setup_from_columns({k: v[0] if k in shared else v for k, v in used.items()}, chunk.controller)
-    batch = (setup.gains(chunk.controller), setup.params, setup.scenario, setup.model)
     res = run_blocks(chunk.controller, spec.config(chunk.controller), batch,
                      _pad(cols["sample_id"], spec.chunk_size).astype(np.int32),
                      _pad(cols["scenario_index"], spec.chunk_size).astype(np.int32), spec.seed, spec.block, devices)
@@ -108,6 +103,54 @@ def compute_chunk(spec: Spec, chunk: Chunk, samples: np.ndarray, shared: set, de
         metrics.update(conditioning_columns(metrics, {k: v[:n_real] for k, v in twin._asdict().items()}))
     traj = None if res.trajectory is None else res.trajectory[:n_real]
     return cols, {k: v[:n_real] for k, v in used.items()}, metrics, traj
+
+
+def _chunk_inputs(spec: Spec, chunk: Chunk, samples: np.ndarray, shared: set):
+    """(cols, used, batch) of a chunk: its columns, the values the runs use, the runs' batch."""
+    cols = rows(spec, chunk.start, chunk.stop, samples)
+    dtype = np.float64 if spec.precision == "float64" else np.float32
+    params = {k: _pad(v, spec.chunk_size) for k, v in cols.items() if k not in ID_COLUMNS}
+    used = {k: v.astype(dtype) for k, v in params.items()}
+    setup = setup_from_columns({k: v[0] if k in shared else v for k, v in used.items()}, chunk.controller)
+    return cols, used, (setup.gains(chunk.controller), setup.params, setup.scenario, setup.model)
+
+
+def _compile_ahead(spec: Spec, chunks, worst, devices) -> "threading.Thread | None":
+    """Start a helper thread that compiles, in the order a sweep needs them, the accuracy
+    check's probe programs after the first controller's and each controller's block program.
+
+    XLA compiles on about one core, so while the main thread compiles or runs, the helper's
+    compiles fill the other core (a cold ``make sweep`` compiled 9 programs, 31 s in all, one
+    after another). The main thread takes each executable when it is ready, or compiles it
+    itself if the helper has not started it. None where the process may use a single core."""
+    import threading
+
+    from .._platform import usable_cores
+    from ..simulate import compile_ahead
+
+    if usable_cores() < 2 or not chunks:
+        return None
+    first = {}
+    for c in chunks:
+        first.setdefault(c.controller, c)
+    samples, shared = plant_samples(spec), shared_columns(spec)
+    run = accuracy.resolved(spec, 1)  # any count: it is a runtime value of the programs
+
+    def work():
+        try:
+            if spec.substeps == "auto":
+                accuracy.compile_probes_ahead(spec, spec.controllers[1:], worst, devices)
+            for ctrl, c in first.items():
+                cols, _, batch = _chunk_inputs(run, c, samples, shared)
+                compile_ahead(ctrl, run.config(ctrl), batch, _pad(cols["sample_id"], spec.chunk_size).astype(np.int32),
+                              _pad(cols["scenario_index"], spec.chunk_size).astype(np.int32), spec.seed, spec.block,
+                              devices)
+        except Exception:  # only a head start: the main thread compiles whatever is missing
+            pass
+
+    t = threading.Thread(target=work, name="ehss-compile-ahead", daemon=True)
+    t.start()
+    return t
 
 
 CONDITION_COLUMNS = ("rmse_spread_mm", "ill_conditioned")
@@ -200,6 +243,10 @@ def run_sweep(spec: Spec, out_dir: Path | None = None, overwrite: bool = False, 
     devices = jax.local_devices() if devices is None else list(devices)
     check_fit(spec, len(devices))
     ident = identity(spec, chunk_size)
+    # the chunks a resume would skip need no program (a stale dataset fails in store.prepare)
+    skip = set() if overwrite else store.finished_chunks(out_dir)
+    helper = _compile_ahead(spec, [c for c in plan_chunks(spec, chunk_size)
+                                   if c.index % num_processes == process_id and c.index not in skip], None, devices)
     acc = None
     if spec.substeps == "auto":
         acc = _accuracy(spec, out_dir, ident, overwrite, devices, log if not quiet else None)
@@ -250,6 +297,8 @@ def run_sweep(spec: Spec, out_dir: Path | None = None, overwrite: bool = False, 
                 break
     bar.close()
     wall = time.perf_counter() - t0
+    if helper is not None:
+        helper.join()
     import datetime
 
     manifest = store.write_manifest(out_dir, ident, {
