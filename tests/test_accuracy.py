@@ -414,7 +414,7 @@ def test_deep_references_resolve_a_slowly_converging_probe_and_keep_a_chaotic_on
     leaves it out, while 128 and 129 differ by 0.018 um), one is chaotic (every count another
     trajectory). One substep passes the first; the deep pair resolves the second, 300 um x
     (1 - 1/128) from its 128-substep reference, so the count is not certified; the third stays
-    ill-conditioned."""
+    ill-conditioned. Held out, the fast and the slow rows are judged the same way."""
     t = np.linspace(0.0, 1.0, 64)
 
     def y(vid, k):
@@ -432,7 +432,8 @@ def test_deep_references_resolve_a_slowly_converging_probe_and_keep_a_chaotic_on
     spec = parse_spec(STIFF)
     cols = {"variation_id": np.arange(3)}
     monkeypatch.setattr(accuracy, "probe_rows", lambda spec, worst=None: {"bsc": (cols, ["fast", "slow", "chaotic"])})
-    monkeypatch.setattr(accuracy, "holdout_rows", lambda spec, probes, n=None: {"bsc": {}})
+    # held out: a fast row and a slow one, which the deep pair judges along with the probes
+    monkeypatch.setattr(accuracy, "holdout_rows", lambda spec, probes, n=None: {"bsc": {"variation_id": np.array([0, 1])}})
     monkeypatch.setattr(accuracy, "_run_full", fake_run)
     rec = accuracy.choose_substeps(spec)
     want = 1e6 * 3e-4 * (1 - 1 / 128)
@@ -447,5 +448,8 @@ def test_deep_references_resolve_a_slowly_converging_probe_and_keep_a_chaotic_on
     rms = [1e3 * np.sqrt(np.mean(y(1, k) ** 2)) for k in (1, 128)]  # the slow probe's RMSE [mm] at 1 and 128
     assert by["slow"]["deep_rmse_diff_um"] == pytest.approx(1e3 * abs(rms[0] - rms[1]))
     assert rec["resolved_rmse_max_diff_um"]["bsc"] == pytest.approx(1e3 * abs(rms[0] - rms[1]))
+    v = rec["held_out"]["bsc"]
+    assert v["rows"] == v["well_conditioned"] == 2 and v["resolved"] == v["beyond_tolerance"] == 1
+    assert v["ill_conditioned"] == 0 and v["max_dev_um"] == pytest.approx(want)
     line = cli._accuracy_line(rec)
     assert "NOT certified: for bsc, 1 probes converge too slowly" in line and "298 um" in line

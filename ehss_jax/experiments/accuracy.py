@@ -60,7 +60,7 @@ What the check assumes, and how it guards against being fooled:
 
 * **Held-out design rows.** The probes decide the count; ``holdout_rows`` (128 unless the
   spec says otherwise) further design rows, none of them a probe, then test it, as a
-  validation set tests a fit. Their share beyond the tolerance (of the well-conditioned ones, with a one-sided 95 %
+  validation set tests a fit. Their share beyond the tolerance (of the rows judged, with a one-sided 95 %
   Clopper-Pearson bound) estimates the dataset's, which the probes cannot: on
   sweeps/monte_carlo.toml 54 of the 126 probes, most corners among them, are
   ill-conditioned and left out, and the counts the rest certify (PID 2, BSC 3) left 5.8 %
@@ -72,8 +72,9 @@ What the check assumes, and how it guards against being fooled:
   also bring the bound to at most that share, or the next count is tried. In float32 the
   8n + 1 reference drifts from the 8n one by rounding, more at larger counts, so a larger
   count leaves more rows out as ill-conditioned (PID: 60 of 512 at 2, 350 at 8): the share is
-  of the rows the check can judge. The held-out rows left out are not judged again by the
-  deep pair (it would cost about a third of the check per 20 rows); their count is reported.
+  of the rows the check can judge. Held-out rows that the 8n references cannot judge are
+  judged against the deep pair below, as the probes are (``resolved`` in the record), so
+  that the share is not biased towards the rows that converge fast.
 
 A probe set that no candidate up to ``CANDIDATES[-1]`` (or the spec's ``substeps_max``)
 satisfies gives that largest count with ``certified = False``; the sweep says so and
@@ -332,23 +333,52 @@ def _max_dev_um(a, b):
 
 
 def held_out_verdict(spec, ctrl, cols, n, tol, devices=None) -> dict:
-    """Rows (quiet columns) judged at count n as a probe is, without the probes' history: left out
-    when their 8n and 8n + 1 references differ by more than ``REF_MARGIN * tol`` or diverge,
-    beyond the tolerance when n is more than ``tol`` from 8n. The JSON-able ``held_out`` record."""
+    """Rows (quiet columns) judged at count n as a probe is, without the probes' history: beyond
+    the tolerance when n is more than ``tol`` from 8n; where their 8n and 8n + 1 references
+    differ by more than ``REF_MARGIN * tol``, judged against the float64 deep pair instead
+    (``resolved``), and left out (``ill_conditioned``) where that pair differs too; left out as
+    unstable where 8n diverges. The JSON-able ``held_out`` record."""
     devices = jax.local_devices() if devices is None else list(devices)
+    st = _held_out_runs(spec, ctrl, cols, n, tol, devices)
+    deep = _deep_check(spec, ctrl, st["cols"], st["y"], st["rmse"], n, tol, devices) if st["left"].size else None
+    return _held_out_record(st, deep)
+
+
+def _held_out_runs(spec, ctrl, cols, n, tol, devices) -> dict:
+    """The held-out rows' runs at n, 8n and 8n + 1, and the rows the deep pair must judge."""
     y_n, _, r_n = _run_full(spec, ctrl, cols, n, devices)
     y_ref, div_ref, r_ref = _run_full(spec, ctrl, cols, REF_FACTOR * n, devices)
     y_pert, _, _ = _run_full(spec, ctrl, cols, REF_FACTOR * n + 1, devices)
     dev, spread = _max_dev_um(y_n, y_ref), _max_dev_um(y_ref, y_pert)
     ill = ~div_ref & (spread > REF_MARGIN * tol)
+    left = np.flatnonzero(ill)
+    return {"n": int(n), "tol": tol, "dev": dev, "ill": ill, "div_ref": div_ref, "r_ref": r_ref,
+            "d_rmse": np.abs(r_n - r_ref), "left": left, "cols": {k: np.asarray(v)[left] for k, v in cols.items()},
+            "y": y_n[left], "rmse": r_n[left]}
+
+
+def _held_out_record(st: dict, deep: dict | None) -> dict:
+    """The ``held_out`` record from :func:`_held_out_runs`'s state and the deep pair's verdict on
+    its left-out rows (None: there were none)."""
+    dev, ill, d_rmse, div_ref, r_ref, tol = (st["dev"].copy(), st["ill"].copy(), st["d_rmse"].copy(), st["div_ref"],
+                                             st["r_ref"], st["tol"])
+    resolved = 0
+    if deep is not None:
+        # left out, the rows the 8n references cannot judge would bias the share (in float32
+        # most of them are only too rounded at 8n)
+        ok = st["left"][deep["resolved"]]
+        dev[ok], d_rmse[ok] = deep["dev_um"][deep["resolved"]], 1e-3 * deep["rmse_diff_um"][deep["resolved"]]
+        ill[ok] = False
+        resolved = int(ok.size)
     use = ~div_ref & ~ill
     k, m = int((dev[use] > tol).sum()), int(use.sum())
     # the metric the dataset reports moves far less than the worst instant of the trace
     # (session 26: rows 129 um off in position had RMSEs within 3e-5 of their 8n values)
-    d_rmse = np.abs(r_n - r_ref)[use]
-    return {"substeps": int(n), "rows": int(len(dev)), "well_conditioned": m, "beyond_tolerance": k,
+    d_rmse = d_rmse[use]
+    return {"substeps": st["n"], "rows": int(len(dev)), "well_conditioned": m, "beyond_tolerance": k,
             "share_beyond": k / m if m else None, "share_beyond_upper": share_upper(k, m),
             "confidence": HOLDOUT_CONFIDENCE, "ill_conditioned": int(ill.sum()), "unstable": int(div_ref.sum()),
+            "resolved": resolved,
             "max_dev_um": _json_float(dev[use].max()) if m else None,
             "p99_dev_um": _json_float(np.percentile(dev[use], 99)) if m else None,
             "max_rmse_diff_um": _json_float(1e3 * d_rmse.max()) if m else None,
@@ -372,8 +402,26 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
     held = holdout_rows(spec, probes)
     cache: dict = {}
 
+    pending: dict = {}  # controller -> held-out runs whose deep verdict comes with the probes' (one deep run)
+
     def held_out_at(ctrl, n):
-        return held_out_verdict(spec, ctrl, held[ctrl], n, tol, devices) if held[ctrl] else None
+        if not held[ctrl]:
+            return None
+        if share_max is None:  # the verdict decides nothing: judge its rows with the probes' deep pair
+            pending[ctrl] = _held_out_runs(spec, ctrl, held[ctrl], n, tol, devices)
+            return None
+        return held_out_verdict(spec, ctrl, held[ctrl], n, tol, devices)
+
+    def log_held(ctrl, n, v):
+        if log and v is not None:
+            up = v["share_beyond_upper"]
+            log(f"accuracy check: {ctrl} at {n} substeps on {v['rows']} held-out design rows: "
+                f"{v['beyond_tolerance']} of {v['well_conditioned']} judged rows beyond {tol:g} um"
+                + (f" (at most {100 * up:.3g} % at {100 * HOLDOUT_CONFIDENCE:g} % confidence; largest "
+                   f"{v['max_dev_um']:.3g} um)" if up is not None else "")
+                + f" ({v['resolved']} judged by the deep references), {v['ill_conditioned']} ill-conditioned"
+                + (f"; their RMSEs within {v['max_rmse_diff_um']:.3g} um ({v['max_rmse_rel_diff']:.2g} relative) "
+                   f"of the references" if v["max_rmse_diff_um"] is not None else ""))
 
     def run_at(ctrl, n):
         if (ctrl, n) not in cache:
@@ -426,15 +474,7 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
                     log(f"accuracy check: {ctrl} at {n} substeps: {int(lt.sum())} probes left out as ill-conditioned "
                         f"at a smaller count have agreeing references at this one and lie beyond {tol:g} um "
                         f"(largest {float(dev[lt].max()):.3g} um); they stay out")
-                if log and v is not None:
-                    up = v["share_beyond_upper"]
-                    log(f"accuracy check: {ctrl} at {n} substeps on {v['rows']} held-out design rows: "
-                        f"{v['beyond_tolerance']} of {v['well_conditioned']} well-conditioned beyond {tol:g} um"
-                        + (f" (at most {100 * up:.3g} % at {100 * HOLDOUT_CONFIDENCE:g} % confidence; largest "
-                           f"{v['max_dev_um']:.3g} um)" if up is not None else "")
-                        + f", {v['ill_conditioned']} ill-conditioned"
-                        + (f"; their RMSEs within {v['max_rmse_diff_um']:.3g} um ({v['max_rmse_rel_diff']:.2g} relative) "
-                           f"of {REF_FACTOR}x the substeps" if v["max_rmse_diff_um"] is not None else ""))
+                log_held(ctrl, n, v)
                 if share_max is None or v is None or v["share_beyond_upper"] is None or \
                         v["share_beyond_upper"] <= share_max:
                     certified[ctrl] = True
@@ -443,8 +483,23 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
         # enough to tell a chaotic loop from one that converges too slowly for its 8n reference
         left = np.flatnonzero(report[ctrl]["ill"])
         y_c, _, rmse_c = run_at(ctrl, chosen[ctrl])
-        deep = _deep_check(spec, ctrl, {k: np.asarray(v)[left] for k, v in probes[ctrl][0].items()},
-                           y_c[left], rmse_c[left], chosen[ctrl], tol, devices) if left.size else None
+        cols_d = {k: np.asarray(v)[left] for k, v in probes[ctrl][0].items()}
+        y_d, rmse_d = y_c[left], rmse_c[left]
+        st = pending.pop(ctrl, None)
+        if st is not None and st["n"] != chosen[ctrl]:
+            st = None  # cannot happen without holdout_share; never judge rows at another count
+        if st is not None and st["left"].size:  # the held-out rows' with the probes': one deep run
+            keys = [k for k in cols_d if k in st["cols"]]
+            cols_d = {k: np.concatenate([cols_d[k], np.asarray(st["cols"][k])]) for k in keys}
+            y_d, rmse_d = np.concatenate([y_d, st["y"]]), np.concatenate([rmse_d, st["rmse"]])
+        both = _deep_check(spec, ctrl, cols_d, y_d, rmse_d, chosen[ctrl], tol, devices) if len(y_d) else None
+        deep = {k: (v[:left.size] if isinstance(v, np.ndarray) else v) for k, v in both.items()} \
+            if both is not None and left.size else None
+        if st is not None:
+            verdict[ctrl] = _held_out_record(st, None if not st["left"].size else
+                                             {k: (v[left.size:] if isinstance(v, np.ndarray) else v)
+                                              for k, v in both.items()})
+            log_held(ctrl, chosen[ctrl], verdict[ctrl])
         r = report[ctrl]
         r["deep_dev_um"] = np.full(len(r["dev_um"]), np.nan)
         r["deep_spread_um"] = np.full(len(r["dev_um"]), np.nan)
