@@ -23,7 +23,7 @@ install: $(STAMP)
 # of the two comes close to 6 minutes here: 290 s and 286 s of pytest on 2026-12-20, 363 s and
 # 404 s in a slower phase an hour and a half later (make test was 391 to 419 s that morning
 # before eight checks moved there), 533 s and 479 s, then 352 s and 371 s, then 341 s and 591 s, from fresh clones on
-# 2026-12-21, 397 s and 388 s on a quiet 2026-12-22, then 256 s, 354 s and 356 s later that day; since session 28 219 s to 265 s from every fresh clone (235 s in session 31); .ci/run runs both, `make test-all` both in one session.
+# 2026-12-21, 397 s and 388 s on a quiet 2026-12-22, then 256 s, 354 s and 356 s later that day; since session 28 219 s to 265 s from every fresh clone (235 s in session 31, 287 s in session 32 with the accuracy check's deep references); .ci/run runs both, `make test-all` both in one session.
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -n auto --dist loadfile -m "not slow"
 

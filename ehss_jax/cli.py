@@ -361,7 +361,7 @@ def _accuracy_line(acc: dict) -> str:
         rmse = [f"{c} {v['max_rmse_diff_um']:.2g} um" for c, v in held.items() if v.get("max_rmse_diff_um") is not None]
         line += (f"\nheld-out design rows beyond {acc['tolerance_um']:g} um at those counts (of the rows judged; "
                  f"bound at {100 * next(iter(held.values()))['confidence']:g} % confidence): " + ", ".join(parts)
-                 + ("; their RMSEs' largest difference from 8x the substeps: " + ", ".join(rmse) if rmse else ""))
+                 + ("; their RMSEs' largest difference from the references: " + ", ".join(rmse) if rmse else ""))
     return line
 
 
