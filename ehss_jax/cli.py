@@ -310,6 +310,15 @@ def cmd_table(args) -> int:
     return 0
 
 
+def _needed_text(acc: dict, ctrls) -> str:
+    """The check's estimate of the counts that would meet the tolerance, where it made one."""
+    est = acc.get("substeps_needed_estimate")
+    if not est:
+        return ""
+    parts = [f"{c} {est[c]}" if est.get(c) is not None else f"{c} none found (order below 0.5)" for c in ctrls]
+    return f"; 1 um would take about: {', '.join(parts)} substeps, by their convergence over one doubling"
+
+
 def _accuracy_line(acc: dict) -> str:
     """One line on the accuracy check: the count, the largest deviation and what was left out."""
     from .experiments.spec import substeps_text
@@ -342,7 +351,8 @@ def _accuracy_line(acc: dict) -> str:
                            f"{max(acc['deep_substeps'][c] for c in slow)} substeps"
                            + (f"; the resolved probes' RMSEs within {rm:.3g} um of theirs"
                               if (rm := max((acc.get('resolved_rmse_max_diff_um') or {}).get(c) or 0.0 for c in slow))
-                              else "") + ")")
+                              else "")
+                           + _needed_text(acc, slow) + ")")
         verdict = "NOT certified: " + "; ".join(reasons) if reasons else "NOT certified"
     line = (f"substeps auto: {counts} ({verdict}; largest position deviation from the references {worst:.3g} um, "
             f"tolerance {acc['tolerance_um']:g} um, {probes} probes, {ill} ill-conditioned "

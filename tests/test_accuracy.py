@@ -448,8 +448,15 @@ def test_deep_references_resolve_a_slowly_converging_probe_and_keep_a_chaotic_on
     rms = [1e3 * np.sqrt(np.mean(y(1, k) ** 2)) for k in (1, 128)]  # the slow probe's RMSE [mm] at 1 and 128
     assert by["slow"]["deep_rmse_diff_um"] == pytest.approx(1e3 * abs(rms[0] - rms[1]))
     assert rec["resolved_rmse_max_diff_um"]["bsc"] == pytest.approx(1e3 * abs(rms[0] - rms[1]))
+    # what 1 um would cost, from its order over one doubling (1 to 2 substeps, both against 128)
+    d1, d2 = 1e6 * 3e-4 * (1 - 1 / 128), 1e6 * 3e-4 * (1 / 2 - 1 / 128)
+    order = np.log2(d1 / d2)
+    assert by["slow"]["order_estimate"] == pytest.approx(order)
+    assert by["slow"]["substeps_needed_estimate"] == pytest.approx(d1 ** (1 / order))
+    assert rec["substeps_needed_estimate"]["bsc"] == int(np.ceil(d1 ** (1 / order))) == 280
     v = rec["held_out"]["bsc"]
     assert v["rows"] == v["well_conditioned"] == 2 and v["resolved"] == v["beyond_tolerance"] == 1
     assert v["ill_conditioned"] == 0 and v["max_dev_um"] == pytest.approx(want)
     line = cli._accuracy_line(rec)
     assert "NOT certified: for bsc, 1 probes converge too slowly" in line and "298 um" in line
+    assert "1 um would take about: bsc 280 substeps" in line

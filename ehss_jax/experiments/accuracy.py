@@ -44,7 +44,10 @@ What the check assumes, and how it guards against being fooled:
   beyond the tolerance makes its controller's count not certified. Only the probes whose
   deep references also differ stay ill-conditioned. The check does not raise the count for
   the resolved probes beyond: they converge at first order, where 1 um would take hundreds
-  of substeps. Measured on sweeps/monte_carlo.toml (benchmarks/RESULTS.md, session 32):
+  of substeps. It estimates that count instead (``substeps_needed_estimate``): each such
+  probe's order p from its deviations at n and 2n (both from its deep reference), and
+  n (dev / tol)^(1/p); none where some probe's p is below ``MIN_ORDER`` (in float32 that is
+  rounding: a count does not help it). Measured on sweeps/monte_carlo.toml (benchmarks/RESULTS.md, session 32):
   at PID 2, BSC 3 and w/FC 4 substeps the old rule left 16, 19 and 19 probes out; 10, 17
   and 19 of them converge, 8, 14 and 12 lie beyond 1 um, by up to 1412, 767 and 715 um (the
   least-damped corners: 658, 225, 85, 35 and 16 um at 3, 6, 12, 24 and 48 BSC substeps in
@@ -102,6 +105,7 @@ N_DESIGN_ROWS = 16
 N_WORST = 8
 HOLDOUT_CONFIDENCE = 0.95
 REF_MARGIN = 0.25  # a reference certifies a tolerance only when its own spread is within this share of it
+MIN_ORDER = 0.5  # below this observed order a probe is said not to converge at these counts
 DEEP_SUBSTEPS = 128  # the float64 pair (128 and 129 substeps) that re-judges the probes left out (docstring)
 
 # For the directed corners: the end of each parameter's range that makes the plant stiffer
@@ -441,7 +445,7 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
         per = {c: tuple(n for n in v if n <= max_substeps) or (max_substeps,) for c, v in per.items()}
     # an ill-conditioned or unstable probe stays out once found so (see the module docstring)
     excluded = {c: np.zeros(len(probes[c][1]), bool) for c in spec.controllers}
-    report, chosen, certified, worst_dev, verdict = {}, {}, {}, {}, {}
+    report, chosen, certified, worst_dev, verdict, needed = {}, {}, {}, {}, {}, {}
     for ctrl in spec.controllers:
         certified[ctrl] = False
         for n in per[ctrl]:
@@ -513,10 +517,27 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
             r["later"] = r["later"] & ~r["resolved"]
             excluded[ctrl] = r["ill"] | r["unstable"]
         r["resolved_beyond"] = r["resolved"] & (r["deep_dev_um"] > tol)
+        r["order"] = np.full(len(r["dev_um"]), np.nan)
+        r["needed"] = np.full(len(r["dev_um"]), np.nan)
+        needed[ctrl] = None
         if r["resolved"].any():
             worst_dev[ctrl] = max(worst_dev[ctrl], float(r["deep_dev_um"][r["resolved"]].max()))
         if r["resolved_beyond"].any():
             certified[ctrl] = False
+            # what a certificate would cost: each such probe's convergence order from n and 2n
+            # (both against its deep reference), extrapolated to the tolerance. An estimate: the
+            # order measured over one doubling need not hold further (stick-slip events)
+            idx = np.flatnonzero(r["resolved_beyond"])
+            at = {int(i): j for j, i in enumerate(left)}
+            n = chosen[ctrl]
+            d1 = r["deep_dev_um"][idx]
+            d2 = _max_dev_um(run_at(ctrl, 2 * n)[0][idx], deep["y"][[at[int(i)] for i in idx]])
+            order = np.log2(d1 / np.maximum(d2, 1e-300))
+            r["order"][idx] = order
+            r["needed"][idx] = np.where(order >= MIN_ORDER, n * (d1 / tol) ** (1.0 / np.maximum(order, MIN_ORDER)),
+                                        np.inf)
+            est = float(r["needed"][idx].max())
+            needed[ctrl] = int(math.ceil(est)) if math.isfinite(est) else None
         if log and deep is not None:
             rb = r["resolved_beyond"]
             log(f"accuracy check: {ctrl}: of {left.size} probes left out, {int(r['resolved'].sum())} converge "
@@ -525,7 +546,11 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
                                                f"{chosen[ctrl]} substeps (largest {float(r['deep_dev_um'][rb].max()):.3g} um)"
                                                if rb.any() else "")
                 + (f", their RMSEs within {float(r['deep_rmse_diff_um'][rb].max()):.3g} um of the deep reference's"
-                   if rb.any() else "") + f"; {int(r['ill'].sum())} stay ill-conditioned")
+                   if rb.any() else "")
+                + ((f"; {tol:g} um would take about {needed[ctrl]} substeps by their convergence from "
+                    f"{chosen[ctrl]} to {2 * chosen[ctrl]}" if needed[ctrl] is not None else
+                    f"; some of them do not converge from {chosen[ctrl]} to {2 * chosen[ctrl]} substeps "
+                    f"(order below {MIN_ORDER:g})") if rb.any() else "") + f"; {int(r['ill'].sum())} stay ill-conditioned")
         for c in list(cache):  # this controller's runs are no longer needed
             if c[0] == ctrl:
                 del cache[c]
@@ -541,6 +566,7 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
                 "left_out_beyond": bool(r["later"][i]),
                 "deep_dev_um": _json_float(r["deep_dev_um"][i]), "deep_spread_um": _json_float(r["deep_spread_um"][i]),
                 "deep_rmse_diff_um": _json_float(r["deep_rmse_diff_um"][i]),
+                "order_estimate": _json_float(r["order"][i]), "substeps_needed_estimate": _json_float(r["needed"][i]),
                 "resolved": bool(r["resolved"][i]), "resolved_beyond": bool(r["resolved_beyond"][i]),
             })
     return {
@@ -561,6 +587,8 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
         "deep_substeps": {c: _deep_count(chosen[c]) for c in spec.controllers},
         "n_resolved": {c: int(report[c]["resolved"].sum()) for c in spec.controllers},
         "n_resolved_beyond": {c: int(report[c]["resolved_beyond"].sum()) for c in spec.controllers},
+        # the count that would bring them within the tolerance, by their order over one doubling
+        "substeps_needed_estimate": needed,
         "resolved_beyond_max_um": {c: _json_float(report[c]["deep_dev_um"][report[c]["resolved_beyond"]].max())
                                    if report[c]["resolved_beyond"].any() else None for c in spec.controllers},
         # the metric moves far less than the worst instant of the position (module docstring)
@@ -596,7 +624,7 @@ def _deep_check(spec, ctrl, cols, y_n, rmse_n, n, tol, devices) -> dict:
         y_d, div_d, rmse_d = _run_full(spec64, ctrl, cols, d, devices, exact=True)
         y_p, _, _ = _run_full(spec64, ctrl, cols, d + 1, devices, exact=True)
     spread = _max_dev_um(y_d, y_p)
-    return {"substeps": d, "spread_um": spread, "dev_um": _max_dev_um(y_n, y_d),
+    return {"substeps": d, "spread_um": spread, "dev_um": _max_dev_um(y_n, y_d), "y": y_d,
             "rmse_diff_um": 1e3 * np.abs(np.asarray(rmse_n, np.float64) - rmse_d),
             "resolved": ~np.asarray(div_d, bool) & (spread <= REF_MARGIN * tol)}
 
