@@ -51,7 +51,8 @@ What the check assumes, and how it guards against being fooled:
   at PID 2, BSC 3 and w/FC 4 substeps the old rule left 16, 19 and 19 probes out; 10, 17
   and 19 of them converge, 8, 14 and 12 lie beyond 1 um, by up to 1412, 767 and 715 um (the
   least-damped corners: 658, 225, 85, 35 and 16 um at 3, 6, 12, 24 and 48 BSC substeps in
-  float64), and 6, 2 and 0 stay ill-conditioned. Their RMSEs move far less (BSC's
+  float64), and 6, 2 and 0 stay ill-conditioned (on one device; `make sweep`, on two, has
+  PID 17, 11 and 8 and w/FC 13 beyond: float32 rounding follows the block layout). Their RMSEs move far less (BSC's
   least-damped corners: 0.05 to 3.7 um between 3 and 384 substeps). Comparing the
   reference spread with the candidate's own deviation (a ratio test) was tried instead and
   let chaotic probes in whenever their spread happened to be small against a millimetre
