@@ -320,14 +320,17 @@ def _probe_inputs(spec, ctrl, cols, n_sub, devices, exact=False) -> tuple:
             padded(cols["scenario_index"]).astype(np.int32), spec.seed, block)
 
 
-def compile_probes_ahead(spec, controllers, worst: dict | None = None, devices=None) -> None:
+def compile_probes_ahead(spec, controllers, worst: dict | None = None, devices=None, stop=None) -> None:
     """Compile the probe programs :func:`choose_substeps` will run for ``controllers`` (a helper
-    thread's job: see :func:`simulate.compile_ahead`)."""
+    thread's job: see :func:`simulate.compile_ahead`); ``stop``: an optional ``threading.Event``
+    that ends the work before the next compile."""
     from ..simulate import compile_ahead
 
     devices = jax.local_devices() if devices is None else list(devices)
     probes = probe_rows(spec, worst)
     for ctrl in controllers:
+        if stop is not None and stop.is_set():
+            return
         compile_ahead(*_probe_inputs(spec, ctrl, probes[ctrl][0], 1, devices), devices)
 
 

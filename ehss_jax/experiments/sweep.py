@@ -21,6 +21,7 @@ Execution model:
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -115,42 +116,56 @@ def _chunk_inputs(spec: Spec, chunk: Chunk, samples: np.ndarray, shared: set):
     return cols, used, (setup.gains(chunk.controller), setup.params, setup.scenario, setup.model)
 
 
-def _compile_ahead(spec: Spec, chunks, worst, devices) -> "threading.Thread | None":
-    """Start a helper thread that compiles, in the order a sweep needs them, the accuracy
-    check's probe programs after the first controller's and each controller's block program.
+@contextlib.contextmanager
+def _compiling_ahead(spec: Spec, chunks, devices):
+    """While the block runs, a helper thread compiles, in the order a sweep needs them, the
+    accuracy check's probe programs after the first controller's and each controller's block
+    program (for ``chunks``, those still to run).
 
     XLA compiles on about one core, so while the main thread compiles or runs, the helper's
     compiles fill the other core (a cold ``make sweep`` compiled 9 programs, 31 s in all, one
     after another). The main thread takes each executable when it is ready, or compiles it
-    itself if the helper has not started it. None where the process may use a single core."""
+    itself if the helper has not started it. On leaving (an error included) the helper stops
+    after the compile it is in, so no compile outlives the sweep. Nothing where the process
+    may use a single core."""
     import threading
 
     from .._platform import usable_cores
     from ..simulate import compile_ahead
 
     if usable_cores() < 2 or not chunks:
-        return None
+        yield
+        return
     first = {}
     for c in chunks:
         first.setdefault(c.controller, c)
     samples, shared = plant_samples(spec), shared_columns(spec)
     run = accuracy.resolved(spec, 1)  # any count: it is a runtime value of the programs
+    stop = threading.Event()
+
+    def block_program(ctrl, c):
+        cols, _, batch = _chunk_inputs(run, c, samples, shared)
+        compile_ahead(ctrl, run.config(ctrl), batch, _pad(cols["sample_id"], spec.chunk_size).astype(np.int32),
+                      _pad(cols["scenario_index"], spec.chunk_size).astype(np.int32), spec.seed, spec.block, devices)
 
     def work():
         try:
             if spec.substeps == "auto":
-                accuracy.compile_probes_ahead(spec, spec.controllers[1:], worst, devices)
+                accuracy.compile_probes_ahead(spec, spec.controllers[1:], None, devices, stop)
             for ctrl, c in first.items():
-                cols, _, batch = _chunk_inputs(run, c, samples, shared)
-                compile_ahead(ctrl, run.config(ctrl), batch, _pad(cols["sample_id"], spec.chunk_size).astype(np.int32),
-                              _pad(cols["scenario_index"], spec.chunk_size).astype(np.int32), spec.seed, spec.block,
-                              devices)
+                if stop.is_set():
+                    return
+                block_program(ctrl, c)
         except Exception:  # only a head start: the main thread compiles whatever is missing
             pass
 
     t = threading.Thread(target=work, name="ehss-compile-ahead", daemon=True)
     t.start()
-    return t
+    try:
+        yield
+    finally:
+        stop.set()
+        t.join()
 
 
 CONDITION_COLUMNS = ("rmse_spread_mm", "ill_conditioned")
@@ -245,8 +260,14 @@ def run_sweep(spec: Spec, out_dir: Path | None = None, overwrite: bool = False, 
     ident = identity(spec, chunk_size)
     # the chunks a resume would skip need no program (a stale dataset fails in store.prepare)
     skip = set() if overwrite else store.finished_chunks(out_dir)
-    helper = _compile_ahead(spec, [c for c in plan_chunks(spec, chunk_size)
-                                   if c.index % num_processes == process_id and c.index not in skip], None, devices)
+    ahead = [c for c in plan_chunks(spec, chunk_size) if c.index % num_processes == process_id and c.index not in skip]
+    with _compiling_ahead(spec, ahead, devices):
+        return _run_sweep(spec, out_dir, overwrite, quiet, process_id, num_processes, log, devices, ident)
+
+
+def _run_sweep(spec, out_dir, overwrite, quiet, process_id, num_processes, log, devices, ident) -> dict:
+    """:func:`run_sweep` after its set-up, while the next programs compile on a helper thread."""
+    chunk_size = spec.chunk_size
     acc = None
     if spec.substeps == "auto":
         acc = _accuracy(spec, out_dir, ident, overwrite, devices, log if not quiet else None)
@@ -297,8 +318,6 @@ def run_sweep(spec: Spec, out_dir: Path | None = None, overwrite: bool = False, 
                 break
     bar.close()
     wall = time.perf_counter() - t0
-    if helper is not None:
-        helper.join()
     import datetime
 
     manifest = store.write_manifest(out_dir, ident, {
