@@ -239,3 +239,8 @@ def test_provenance_states_the_probes_and_the_held_out_share():
     assert "30 ill-conditioned" in text and "PID 4 of 115 (at most 7.8 % at 95 % confidence)" in text
     assert "BSC" not in text.split("held-out")[1]  # no held-out rows for BSC: nothing said of them
     assert "held-out" not in _accuracy_text({**acc, "held_out": {"pid": None, "bsc": None}})
+    # not certified: probes the deep references resolved lie beyond, and what the tolerance would cost
+    slow = _accuracy_text({**acc, "certified": False, "n_resolved_beyond": {"pid": 3, "bsc": 1},
+                           "deep_substeps": {"pid": 128, "bsc": 128}, "substeps_needed_estimate": {"pid": 2521, "bsc": None}})
+    assert "NOT certified on 84 probes" in slow and "4 converge too slowly for 8x the substeps" in slow
+    assert "the tolerance would take about PID 2521, BSC no count found substeps" in slow

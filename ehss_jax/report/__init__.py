@@ -482,6 +482,16 @@ def _identify_section(idents: list, out: Path) -> str:
     return "".join(parts)
 
 
+def _needed_text(acc: dict) -> str:
+    """The check's estimate of the count that would meet the tolerance, per controller it made one for."""
+    est = {c: v for c, v in (acc.get("substeps_needed_estimate") or {}).items() if (acc.get("n_resolved_beyond") or {}).get(c)}
+    if not est:
+        return ""
+    return "; the tolerance would take about " + ", ".join(
+        f"{LABELS.get(c, c)} {v}" if v is not None else f"{LABELS.get(c, c)} no count found" for c, v in est.items()
+    ) + " substeps (estimated from each such probe's convergence over one doubling)"
+
+
 def _accuracy_text(acc: dict) -> str:
     """The dataset's substep counts and what the accuracy check measured of them, in one line:
     the probes' verdict, then the held-out design rows' share beyond the tolerance (what
@@ -494,7 +504,7 @@ def _accuracy_text(acc: dict) -> str:
             f"tolerance {tol:g} um, {sum((acc.get('n_ill_conditioned') or {}).values())} ill-conditioned left out"
             + (f"; {slow} converge too slowly for {acc.get('reference_factor')}x the substeps to judge them and lie "
                f"beyond the tolerance, by float64 references at {max(acc['deep_substeps'].values())} substeps"
-               if slow else "") + ")")
+               + _needed_text(acc) if slow else "") + ")")
     held = {c: v for c, v in (acc.get("held_out") or {}).items() if v}
     if held:
         text += "; held-out design rows beyond the tolerance: " + ", ".join(
