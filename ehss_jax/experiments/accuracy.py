@@ -283,11 +283,6 @@ def worst_rows(out_dir, spec, k: int = N_WORST) -> dict | None:
     return out
 
 
-def _run(spec, ctrl, cols, n_sub, devices, exact=False):
-    """(y trajectories, diverged) of probe rows at n_sub substeps."""
-    return _run_full(spec, ctrl, cols, n_sub, devices, exact)[:2]
-
-
 def _run_full(spec, ctrl, cols, n_sub, devices, exact=False):
     """(y trajectories, diverged, RMSE [mm]) of probe rows at n_sub substeps.
 
@@ -501,12 +496,9 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
             cols_d = {k: np.concatenate([cols_d[k], np.asarray(st["cols"][k])]) for k in keys}
             y_d, rmse_d = np.concatenate([y_d, st["y"]]), np.concatenate([rmse_d, st["rmse"]])
         both = _deep_check(spec, ctrl, cols_d, y_d, rmse_d, chosen[ctrl], tol, devices) if len(y_d) else None
-        deep = {k: (v[:left.size] if isinstance(v, np.ndarray) else v) for k, v in both.items()} \
-            if both is not None and left.size else None
+        deep = _rows_of(both, slice(0, left.size)) if both is not None and left.size else None
         if st is not None:
-            verdict[ctrl] = _held_out_record(st, None if not st["left"].size else
-                                             {k: (v[left.size:] if isinstance(v, np.ndarray) else v)
-                                              for k, v in both.items()})
+            verdict[ctrl] = _held_out_record(st, _rows_of(both, slice(left.size, None)) if st["left"].size else None)
             log_held(ctrl, chosen[ctrl], verdict[ctrl])
         r = report[ctrl]
         r["deep_dev_um"] = np.full(len(r["dev_um"]), np.nan)
@@ -524,8 +516,6 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
         r["order"] = np.full(len(r["dev_um"]), np.nan)
         r["needed"] = np.full(len(r["dev_um"]), np.nan)
         needed[ctrl] = None
-        if r["resolved"].any():
-            worst_dev[ctrl] = max(worst_dev[ctrl], float(r["deep_dev_um"][r["resolved"]].max()))
         if r["resolved_beyond"].any():
             certified[ctrl] = False
             # what a certificate would cost: each such probe's convergence order from n and 2n
@@ -603,6 +593,11 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
         "perturbation": f"{REF_FACTOR}n+1 substeps against {REF_FACTOR}n", "sensors": "quantiser and sensor noise off", "seconds": round(time.perf_counter() - t0, 2),
         "probes": probes_out,
     }
+
+
+def _rows_of(deep: dict, rows: slice) -> dict:
+    """Some rows of a :func:`_deep_check` verdict (its arrays sliced, its scalars kept)."""
+    return {k: (v[rows] if isinstance(v, np.ndarray) else v) for k, v in deep.items()}
 
 
 def _deep_count(n: int) -> int:
