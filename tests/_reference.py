@@ -31,6 +31,10 @@ from scipy.integrate import solve_ivp
 #: absolute tolerances per state [m, m/s, Pa, Pa, m, V]
 ATOL = np.array([1e-12, 1e-12, 1e-2, 1e-2, 1e-14, 1e-12])
 RTOL = 1e-10
+#: the margin [Pa/s] by which a pinned chamber's free derivative must point inwards to release it
+RELEASE_RATE = 1.0
+#: how far [Pa] beyond a rail a free chamber's pressure must go to be pinned (below ATOL's 1e-2)
+PIN_MARGIN = 1e-3
 
 
 class Plant:
@@ -156,3 +160,98 @@ class Plant:
         if not sol.success:
             raise RuntimeError(f"solve_ivp failed on [{t0}, {t1}]: {sol.message}")
         return sol.y[:, -1], sol.nfev
+
+    # -- pressures held inside [Pr, Ps] (cavitation and relief) -----------------
+
+    def hold_projected(self, x0, us: float, t0: float, t1: float, method: str = "Radau"):
+        """:meth:`hold` for the system whose chamber pressures cannot leave ``[Pr, Ps]``.
+
+        MODEL.md's chamber equations can drive a pressure below the return pressure (the
+        piston outruns the valve's flow: cavitation) or above the supply. The constrained
+        system holds it at the rail while its free derivative points outwards and releases it
+        when that derivative turns inwards. Integrated here as a hybrid system, mode by mode:
+        a free chamber ends its mode when its pressure reaches a rail (an event), a pinned
+        one when its free derivative changes sign (an event); each mode is its own
+        ``solve_ivp`` call. Returns ``(x(t1), nfev, pinned_time, switches)``.
+        """
+        fun, jac = self.make_rhs(us)
+        rails = (self.Pr, self.Ps)
+        x = np.array(x0, dtype=float)
+        pinned = [None, None]  # per chamber: None (free), or the index of the rail it is held at
+        t, nfev, held, switches = t0, 0, 0.0, 0
+
+        def settle_modes(tt, xx):
+            # At the start of every mode, not only through events: when two chambers switch at
+            # nearly one instant, the second one's condition can already hold where the first
+            # one's event ends the solve, and an event function that starts past its root
+            # never fires.
+            dp = fun(tt, xx)
+            for i in (0, 1):
+                p = xx[2 + i]
+                if pinned[i] is None:
+                    if p <= rails[0] and dp[2 + i] <= 0.0:
+                        pinned[i], xx[2 + i] = 0, rails[0]
+                    elif p >= rails[1] and dp[2 + i] >= 0.0:
+                        pinned[i], xx[2 + i] = 1, rails[1]
+                elif (1.0 if pinned[i] == 0 else -1.0) * dp[2 + i] > RELEASE_RATE:
+                    pinned[i] = None
+
+        def mode_fun(tt, xx):
+            d = fun(tt, xx)
+            for i in (0, 1):
+                if pinned[i] is not None:
+                    d[2 + i] = 0.0
+            return d
+
+        def mode_jac(tt, xx):
+            J = jac(tt, xx)
+            for i in (0, 1):
+                if pinned[i] is not None:
+                    J[2 + i, :] = 0.0
+            return J
+
+        while t < t1:
+            if switches > 1000:
+                raise RuntimeError(f"more than 1000 mode switches in [{t0}, {t1}]: the modes chatter")
+            settle_modes(t, x)
+            events = []
+            for i in (0, 1):
+                if pinned[i] is None:
+                    # pinned when it is PIN_MARGIN beyond a rail: a pressure released exactly at
+                    # the rail must not count as reaching it again on rounding alone
+                    for r, direction in ((0, -1.0), (1, 1.0)):
+                        ev = (lambda tt, xx, i=i, r=r, o=direction * PIN_MARGIN: xx[2 + i] - rails[r] - o)
+                        ev.terminal, ev.direction = True, direction
+                        events.append((ev, i, None))
+                else:
+                    # released when the free derivative points inwards again, by a margin far
+                    # below the pressure rates that matter (1 Pa/s): without it the located
+                    # release time can fall just short of the sign change, the pressure dips
+                    # out again at once, and the modes chatter
+                    sgn = 1.0 if pinned[i] == 0 else -1.0
+                    ev = (lambda tt, xx, i=i, sgn=sgn: sgn * fun(tt, xx)[2 + i] - RELEASE_RATE)
+                    ev.terminal, ev.direction = True, 1.0
+                    events.append((ev, i, pinned[i]))
+            kw = dict(jac=mode_jac) if method in ("Radau", "BDF", "LSODA") else {}
+            sol = solve_ivp(mode_fun, (t, t1), x, method=method, rtol=RTOL, atol=ATOL,
+                            events=[e for e, _, _ in events], **kw)
+            if not sol.success:
+                raise RuntimeError(f"solve_ivp failed on [{t}, {t1}]: {sol.message}")
+            nfev += sol.nfev
+            t_end = float(sol.t[-1])
+            if any(p is not None for p in pinned):
+                held += t_end - t
+            x = sol.y[:, -1].copy()
+            if sol.status == 1:  # an event ended the mode
+                k = next(j for j, te in enumerate(sol.t_events) if len(te))
+                _, i, was = events[k]
+                x = sol.y_events[k][0].copy()
+                t_end = float(sol.t_events[k][0])
+                if was is None:  # a free chamber reached a rail
+                    r = 0 if abs(x[2 + i] - rails[0]) < abs(x[2 + i] - rails[1]) else 1
+                    pinned[i], x[2 + i] = r, rails[r]
+                else:
+                    pinned[i] = None
+                switches += 1
+            t = t_end
+        return x, nfev, held, switches

@@ -17,8 +17,15 @@ are advanced by their exact solutions instead of by RK4 stages:
   velocities' exact updates. Order: 4 for the mechanical/hydraulic states when z is
   slow; the z coupling is first order in ``a h`` only where ``a h`` is small.
 
-Pressures are clipped to ``[0, Ps]`` after each substep (anti-cavitation and
-relief); square-root arguments are clipped at 0 with gradient-safe guards.
+Pressures are clipped to ``[0, Ps]`` (anti-cavitation and relief) after each substep
+and in every RK stage state. The stage clip matters where a chamber cavitates for a
+while (a chattering loop): its pressure then slides along 0, and stages that extrapolate
+it below 0 put a force error of order h into every substep, so the clip after the step
+alone converges at first order. With the stage clip the sliding chamber is at 0 in every
+stage, and the error comes only from entering and leaving the rail (sweeps/monte_carlo.toml's
+least-damped corners, BSC, float64 against 384 substeps: 16 to 35 um at 48 substeps with
+the clip after the step alone, 0.09 to 0.6 um with it; benchmarks/RESULTS.md, session 33).
+Square-root arguments are clipped at 0 with gradient-safe guards.
 """
 
 from __future__ import annotations
@@ -205,7 +212,10 @@ def _step(s, us, t, d_extra, c: Coefficients):
     ds = (load_force(t, c.load) + d_extra, d_half, d_half, load_force(t + h, c.load) + d_extra)
 
     def deriv(q, z, a, i):
-        return _stage(*q, z, a, xvs[i], ds[i], c)
+        y, v, P1, P2 = q
+        if i > 0:  # the start state is inside already (clipped after the last substep)
+            P1, P2 = jnp.clip(P1, 0.0, c.Ps), jnp.clip(P2, 0.0, c.Ps)
+        return _stage(y, v, P1, P2, z, a, xvs[i], ds[i], c)
 
     (y1, v1, P11, P21), z1 = lugre_rk4((y0, v0, P10, P20), z0, deriv, h, c.lugre)
     return (y1, v1, jnp.clip(P11, 0.0, c.Ps), jnp.clip(P21, 0.0, c.Ps), z1, xv_full)
