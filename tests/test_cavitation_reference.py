@@ -17,7 +17,7 @@ What is required, and why each check can fail:
 * the engine at 10 substeps (the other reference tests' count) tracks it within 1 um;
 * the engine converges faster than first order from 4 to 16 substeps (error ratio at least
   8, where first order gives 4; measured 1.01, 0.18 and 0.037 um at 4, 10 and 16). Clipping
-  the pressures only after each substep, as the engine did before session 33 (2026-12-24),
+  the pressures only after each substep, as the engine did before session 33 (2026-12-23),
   gave 535, 217 and 136 um here (ratio 3.9): its RK stages extrapolated a chamber held at a
   rail beyond it, a force error of order h in every substep it stays there.
 """

@@ -340,11 +340,16 @@ def test_chatter_weight_charges_each_run_its_command_chatter():
 @pytest.mark.slow  # an 80-evaluation tuning run: about 60 s
 def test_chattering_start_is_brought_back_on_every_plant(tmp_path, monkeypatch):
     """Gains 20x too high: on every plant of the batch the valve chatters between its limits
-    (saturated over 85 % of the time) and the linearised loop grows. Within 80 evaluations,
+    (saturated over 85 % of the time) and the linearised loop grows. Within 120 evaluations,
     method gradient (stability-informed: an unstable run's gradient is its stabilising
     direction) brings every plant's loop back to a stable, unsaturated one with a tenth of the
     RMSE, with no divergence and never a NaN. (Before the stability-informed gradient it cut
-    the RMSE by about 60 % and left the valve saturated 22 to 71 % of the time.)
+    the RMSE by about 60 % and left the valve saturated 22 to 71 % of the time.) The budget was
+    80 evaluations until session 33, where the stage-wise pressure clip changed this chattering
+    start's path and 80 and 100 evaluations ended with the loops tracking but still unstable by
+    the linearisation (growth 3.9 to 9.1 /s); so did 80 on the engine before it when nothing read
+    the fields first (0.6 to 7.4 /s). 120 ended stable on the three paths tried (this test, and
+    both engines without the read: growth -9.5 to -2.9 /s, RMSE 0.035 to 0.043 mm).
 
     At this start, where every loop grows, the method's two fields as run_tune builds them
     differ: the second is the plain pathwise gradient of the same loss (jax.jacfwd of the
@@ -354,7 +359,7 @@ def test_chattering_start_is_brought_back_on_every_plant(tmp_path, monkeypatch):
     from ehss_jax.experiments import optimisers
 
     # the held-out batch has the training batch's shape (its corners too): one loss program for both
-    text = tune_text("pid", tune_extra="max_evals = 80\ncorners = true\nvalidation_n = 4\n"
+    text = tune_text("pid", tune_extra="max_evals = 120\ncorners = true\nvalidation_n = 4\n"
                                        "validation_corners = true\n[tune.init]\n"
                                        "kp = 3e4\nki = 3e6\nkd = 30.0\n"
                                        "[tune.bounds]\nkp = [1.0, 1e7]\nki = [1.0, 1e9]\nkd = [1e-3, 1e4]",
@@ -430,8 +435,8 @@ def test_chattering_start_is_brought_back_on_every_plant(tmp_path, monkeypatch):
 @pytest.mark.slow  # four gradient programs over a 2 s bench batch: about 25 s
 def test_windowed_sensitivities():
     """A sensitivity window leaves the loss unchanged; a window as long as the horizon is the
-    full gradient; from an oscillating start the windowed gradient is finite, orders smaller than
-    the full one, and a short step against it lowers the true (full-horizon) loss."""
+    full gradient; from an oscillating start the windowed gradient is finite, more than an order
+    smaller than the full one, and a short step against it lowers the true (full-horizon) loss."""
     text = tune_text("pid", tune_extra="[tune.init]\nkp = 1375.0\nki = 97000.0\nkd = 3.4",
                      head_extra="[sampling]\nn = 4\n[params.plant]\n"
                                 "m = { dist = \"loguniform\", low = 30.0, high = 120.0 }\n"
@@ -451,7 +456,9 @@ def test_windowed_sensitivities():
     g_full = np.asarray(grad(phi, None))
     g_win = np.asarray(grad(phi, jnp.int32(100)))
     assert np.all(np.isfinite(g_win)) and np.linalg.norm(g_win) > 0
-    assert np.linalg.norm(g_win) < 1e-2 * np.linalg.norm(g_full)  # the full one grows with the horizon
+    # the full one grows with the horizon: 45 times the windowed one at this 2 s horizon and
+    # 8000 times at 4 s (234 times at 2 s before the stage-wise pressure clip of session 33)
+    assert np.linalg.norm(g_win) < 0.1 * np.linalg.norm(g_full)
     d = -g_win / np.linalg.norm(g_win)
     assert float(value(phi + 0.2 * d, None)) < full
 
