@@ -34,8 +34,9 @@ What the check assumes, and how it guards against being fooled:
 
   That test cannot tell an ill-conditioned probe from one whose 8n reference is itself
   inaccurate by more than a quarter of the tolerance, which happens at small n on the
-  corners of a wide box: stick-slip and saturation events converge at first order, so
-  their 8n and 8n + 1 references differ by about e(n) / (8 * 8n) even in float64. Once the
+  corners of a wide box: their loops chatter, with chambers held at a rail for part of every
+  cycle, and converge slowly at small counts, so their 8n and 8n + 1 references can differ
+  by that much even in float64. Once the
   count is chosen, every probe left out as ill-conditioned is therefore judged again
   against a float64 pair at D and D + 1 substeps (D = ``DEEP_SUBSTEPS``, at least 2 * 8n):
   where those two agree within ``REF_MARGIN`` times the tolerance the probe converges and
@@ -43,17 +44,20 @@ What the check assumes, and how it guards against being fooled:
   includes the probe's own rounding, as the dataset's rows do), and a resolved probe
   beyond the tolerance makes its controller's count not certified. Only the probes whose
   deep references also differ stay ill-conditioned. The check does not raise the count for
-  the resolved probes beyond: they converge at first order, where 1 um would take hundreds
-  of substeps. It estimates that count instead (``substeps_needed_estimate``): each such
+  the resolved probes beyond: on the default box 1 um at every instant would take tens to
+  hundreds of substeps. It estimates that count instead (``substeps_needed_estimate``): each such
   probe's order p from its deviations at n and 2n (both from its deep reference), and
   n (dev / tol)^(1/p); none where some probe's p is below ``MIN_ORDER`` (in float32 that is
-  rounding: a count does not help it). Measured on sweeps/monte_carlo.toml (benchmarks/RESULTS.md, session 32):
-  at PID 2, BSC 3 and w/FC 4 substeps the old rule left 16, 19 and 19 probes out; 10, 17
-  and 19 of them converge, 8, 14 and 12 lie beyond 1 um, by up to 1412, 767 and 715 um (the
-  least-damped corners: 658, 225, 85, 35 and 16 um at 3, 6, 12, 24 and 48 BSC substeps in
-  float64), and 6, 2 and 0 stay ill-conditioned (on one device; `make sweep`, on two, has
-  PID 17, 11 and 8 and w/FC 13 beyond: float32 rounding follows the block layout). Their RMSEs move far less (BSC's
-  least-damped corners: 0.05 to 3.7 um between 3 and 384 substeps). Comparing the
+  rounding: a count does not help it). The order between the sweep's small counts is the
+  slowest these probes show, so the estimate is pessimistic. Measured on
+  sweeps/monte_carlo.toml (benchmarks/RESULTS.md, sessions 32 and 33; `make sweep`, float32,
+  two devices): at PID 2, BSC 3 and w/FC 4 substeps the old rule leaves 17, 19 and 19 probes
+  out; 11, 19 and 19 of them converge, 8, 16 and 13 lie beyond 1 um, by up to 733, 492 and
+  300 um, and 6, 0 and 0 stay ill-conditioned; their RMSEs are within 0.84, 0.78 and 1.36 um
+  of the deep references'. Before the plant clipped its pressures in every RK stage (session
+  33) those probes converged at first order and were up to 1412, 767 and 715 um off (BSC's
+  least-damped corners in float64: 658, 225, 85, 35 and 16 um at 3, 6, 12, 24 and 48
+  substeps; now 407, 104, 22, 3.0 and 0.42 um on the s30_025 one). Comparing the
   reference spread with the candidate's own deviation (a ratio test) was tried instead and
   let chaotic probes in whenever their spread happened to be small against a millimetre
   deviation. ``n_left_out_beyond`` still counts the probes left out at a smaller count whose
@@ -70,8 +74,8 @@ What the check assumes, and how it guards against being fooled:
   ill-conditioned and left out, and the counts the rest certify (PID 2, BSC 3) left 5.8 %
   and 5.7 % of 452 and 474 held-out rows beyond 1 um, by up to 129 and 83 um (float32; in
   float64, where fewer rows are ill-conditioned, 7.9 % of PID's at 2 substeps). Those rows
-  converge slowly (about first order: slow events such as stick-slip), so raising the count
-  for all rows buys little (PID at 8 substeps: 7 of 162 still beyond; benchmarks/RESULTS.md,
+  converged slowly (about first order before session 33's stage clip), so raising the count
+  for all rows bought little (PID at 8 substeps: 7 of 162 still beyond; benchmarks/RESULTS.md,
   session 26). The share is recorded and printed; with ``holdout_share`` set, a count must
   also bring the bound to at most that share, or the next count is tried. In float32 the
   8n + 1 reference drifts from the 8n one by rounding, more at larger counts, so a larger
