@@ -312,11 +312,13 @@ def cmd_table(args) -> int:
 
 def _needed_text(acc: dict, ctrls) -> str:
     """The check's estimate of the counts that would meet the tolerance, where it made one."""
+    from .experiments.spec import needed_text
+
     est = acc.get("substeps_needed_estimate")
     if not est:
         return ""
-    parts = [f"{c} {est[c]}" if est.get(c) is not None else f"{c} none found (order below 0.5)" for c in ctrls]
-    return f"; 1 um would take about: {', '.join(parts)} substeps, by their convergence over one doubling"
+    basis = acc.get("substeps_needed_basis") or {}
+    return "; " + "; ".join(f"{c}: {needed_text(acc['tolerance_um'], est.get(c), basis.get(c))}" for c in ctrls)
 
 
 def _accuracy_line(acc: dict) -> str:

@@ -448,15 +448,42 @@ def test_deep_references_resolve_a_slowly_converging_probe_and_keep_a_chaotic_on
     rms = [1e3 * np.sqrt(np.mean(y(1, k) ** 2)) for k in (1, 128)]  # the slow probe's RMSE [mm] at 1 and 128
     assert by["slow"]["deep_rmse_diff_um"] == pytest.approx(1e3 * abs(rms[0] - rms[1]))
     assert rec["resolved_rmse_max_diff_um"]["bsc"] == pytest.approx(1e3 * abs(rms[0] - rms[1]))
-    # what 1 um would cost, from its order over one doubling (1 to 2 substeps, both against 128)
-    d1, d2 = 1e6 * 3e-4 * (1 - 1 / 128), 1e6 * 3e-4 * (1 / 2 - 1 / 128)
-    order = np.log2(d1 / d2)
+    # what 1 um would cost: the check ran 1, 2 (= 2n) and 8 (the 8n reference) substeps; none is
+    # within 1 um of the 128-substep reference, so the order between 2 and 8 (the largest count
+    # within a quarter of 128, and the largest at most half of it) is extrapolated from 8
+    d2, d8 = (1e6 * 3e-4 * (1 / k - 1 / 128) for k in (2, 8))
+    order = np.log(d2 / d8) / np.log(4.0)
     assert by["slow"]["order_estimate"] == pytest.approx(order)
-    assert by["slow"]["substeps_needed_estimate"] == pytest.approx(d1 ** (1 / order))
-    assert rec["substeps_needed_estimate"]["bsc"] == int(np.ceil(d1 ** (1 / order))) == 280
+    assert by["slow"]["substeps_needed_estimate"] == pytest.approx(8 * d8 ** (1 / order))
+    assert rec["substeps_needed_estimate"]["bsc"] == int(np.ceil(8 * d8 ** (1 / order))) == 250
+    assert rec["substeps_needed_basis"]["bsc"] == {"counts": [2, 8], "min_order": 0.5, "probes": 1, "not_converging": 0}
     v = rec["held_out"]["bsc"]
     assert v["rows"] == v["well_conditioned"] == 2 and v["resolved"] == v["beyond_tolerance"] == 1
     assert v["ill_conditioned"] == 0 and v["max_dev_um"] == pytest.approx(want)
     line = cli._accuracy_line(rec)
     assert "NOT certified: for bsc, 1 probes converge too slowly" in line and "298 um" in line
-    assert "1 um would take about: bsc 280 substeps" in line
+    assert "bsc: 1 um would take about 250 substeps by their convergence from 2 to 8" in line
+
+
+def test_the_count_estimate_measures_where_it_can_and_counts_the_probes_that_do_not_converge():
+    """``_needed_from`` on deviations written here in closed form, against a 128-substep reference."""
+    from ehss_jax.experiments.accuracy import _needed_from
+
+    ks = (3, 6, 8, 16, 24)
+    # two probes at third order: 1 um is met at 24 by both (and at 16 by the second alone)
+    devs = {k: np.array([400.0 * (3 / k) ** 3, 100.0 * (3 / k) ** 3]) for k in ks}
+    assert devs[16][0] > 1.0 >= devs[24][0] and devs[16][1] <= 1.0 < devs[8][1]
+    order, est, basis = _needed_from(devs, 1.0, 128)
+    assert basis == {"measured": 24} and list(est) == [24, 16]
+    np.testing.assert_allclose(order, 3.0)  # between 8 and 24: the largest count, and the largest at most half of it
+    # a first-order probe beyond 1 um at 24, and one that does not converge (float32 rounding)
+    devs = {k: np.array([300.0 / k, 5.0]) for k in ks}
+    order, est, basis = _needed_from(devs, 1.0, 128)
+    assert basis == {"counts": [8, 24], "min_order": 0.5, "probes": 2, "not_converging": 1}
+    np.testing.assert_allclose(order, [1.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(est[0], 24 * (300.0 / 24) ** 1.0)
+    assert est[1] == np.inf
+    # counts beyond a quarter of the deep reference are not used: its own error would show
+    devs = {**devs, 48: np.array([300.0 / 48, 5.0])}
+    assert _needed_from(devs, 1.0, 128)[2]["counts"] == [8, 24]
+    assert _needed_from(devs, 1.0, 256)[2]["counts"] == [24, 48]

@@ -243,4 +243,15 @@ def test_provenance_states_the_probes_and_the_held_out_share():
     slow = _accuracy_text({**acc, "certified": False, "n_resolved_beyond": {"pid": 3, "bsc": 1},
                            "deep_substeps": {"pid": 128, "bsc": 128}, "substeps_needed_estimate": {"pid": 2521, "bsc": None}})
     assert "NOT certified on 84 probes" in slow and "4 converge too slowly for 8x the substeps" in slow
-    assert "the tolerance would take about PID 2521, BSC no count found substeps" in slow
+    # a record from before session 33 has no basis: its estimate came from one doubling
+    assert ("PID: 1 um would take about 2521 substeps by their convergence over one doubling; "
+            "BSC: no count found (order below 0.5 over one doubling)") in slow
+    # since then the record says what the estimate rests on: counts the check ran, or a measurement
+    based = _accuracy_text({**acc, "certified": False, "n_resolved_beyond": {"pid": 3, "bsc": 1},
+                            "deep_substeps": {"pid": 128, "bsc": 128}, "substeps_needed_estimate": {"pid": 70, "bsc": 24},
+                            "substeps_needed_basis": {"pid": {"counts": [8, 16], "min_order": 0.5, "probes": 3,
+                                                              "not_converging": 1},
+                                                      "bsc": {"measured": 24}}})
+    assert ("PID: 1 um would take about 70 substeps by their convergence from 8 to 16, for 2 of them; 1 does "
+            "not converge (order below 0.5 from 8 to 16 substeps); "
+            "BSC: 1 um takes 24 substeps (measured against the deep references)") in based

@@ -45,11 +45,16 @@ What the check assumes, and how it guards against being fooled:
   beyond the tolerance makes its controller's count not certified. Only the probes whose
   deep references also differ stay ill-conditioned. The check does not raise the count for
   the resolved probes beyond: on the default box 1 um at every instant would take tens to
-  hundreds of substeps. It estimates that count instead (``substeps_needed_estimate``): each such
-  probe's order p from its deviations at n and 2n (both from its deep reference), and
-  n (dev / tol)^(1/p); none where some probe's p is below ``MIN_ORDER`` (in float32 that is
-  rounding: a count does not help it). The order between the sweep's small counts is the
-  slowest these probes show, so the estimate is pessimistic. Measured on
+  hundreds of substeps. It estimates that count instead (``substeps_needed_estimate``, with
+  ``substeps_needed_basis``) from the runs it has made anyway: each such probe's deviation from
+  its deep reference at n, 2n and its candidates' 8x references up to a quarter of the deep
+  count; the smallest of those counts that holds them all within the tolerance (measured), or
+  else each probe's order p between the largest count kb and the largest at most kb / 2,
+  extrapolated as kb (dev / tol)^(1/p), the largest over the probes whose p is at least
+  ``MIN_ORDER``; those below it are counted apart (in float32 that is rounding: a count does
+  not help them). Before session 33 it used n and 2n
+  alone, the counts where a chattering probe converges slowest, and overstated the count
+  (BSC on the default sweep: 496). Measured on
   sweeps/monte_carlo.toml (benchmarks/RESULTS.md, sessions 32 and 33; `make sweep`, float32,
   two devices): at PID 2, BSC 3 and w/FC 4 substeps the old rule leaves 17, 19 and 19 probes
   out; 11, 19 and 19 of them converge, 8, 16 and 13 lie beyond 1 um, by up to 733, 492 and
@@ -100,6 +105,7 @@ import numpy as np
 
 from ..simulate import TRAJ_FIELDS, run_blocks
 from .schema import RATIO_FIELD
+from .spec import needed_text
 from .variations import column_names, plant_samples, rows, setup_from_columns
 
 CANDIDATES = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64)
@@ -448,7 +454,7 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
         per = {c: tuple(n for n in v if n <= max_substeps) or (max_substeps,) for c, v in per.items()}
     # an ill-conditioned or unstable probe stays out once found so (see the module docstring)
     excluded = {c: np.zeros(len(probes[c][1]), bool) for c in spec.controllers}
-    report, chosen, certified, worst_dev, verdict, needed = {}, {}, {}, {}, {}, {}
+    report, chosen, certified, worst_dev, verdict, needed, basis = {}, {}, {}, {}, {}, {}, {}
     for ctrl in spec.controllers:
         certified[ctrl] = False
         for n in per[ctrl]:
@@ -519,22 +525,27 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
         r["resolved_beyond"] = r["resolved"] & (r["deep_dev_um"] > tol)
         r["order"] = np.full(len(r["dev_um"]), np.nan)
         r["needed"] = np.full(len(r["dev_um"]), np.nan)
-        needed[ctrl] = None
+        needed[ctrl], basis[ctrl] = None, None
         if r["resolved_beyond"].any():
             certified[ctrl] = False
-            # what a certificate would cost: each such probe's convergence order from n and 2n
-            # (both against its deep reference), extrapolated to the tolerance. An estimate: the
-            # order measured over one doubling need not hold further (stick-slip events)
+            # what a certificate would cost: each such probe's deviation from its deep reference at
+            # the larger counts the check has run anyway (its candidates' 8n references, and 2n),
+            # the smallest that meets the tolerance, or else the order between the two largest
+            # extrapolated to it (see _needed_from)
             idx = np.flatnonzero(r["resolved_beyond"])
             at = {int(i): j for j, i in enumerate(left)}
             n = chosen[ctrl]
-            d1 = r["deep_dev_um"][idx]
-            d2 = _max_dev_um(run_at(ctrl, 2 * n)[0][idx], deep["y"][[at[int(i)] for i in idx]])
-            order = np.log2(d1 / np.maximum(d2, 1e-300))
-            r["order"][idx] = order
-            r["needed"][idx] = np.where(order >= MIN_ORDER, n * (d1 / tol) ** (1.0 / np.maximum(order, MIN_ORDER)),
-                                        np.inf)
-            est = float(r["needed"][idx].max())
+            run_at(ctrl, 2 * n)
+            tried = [m for m in per[ctrl] if m <= n]
+            counts = sorted({k for m in tried for k in (m, REF_FACTOR * m)} | {2 * n})
+            y_deep = deep["y"][[at[int(i)] for i in idx]]
+            devs = {k: (r["deep_dev_um"][idx] if k == n else _max_dev_um(run_at(ctrl, k)[0][idx], y_deep))
+                    for k in counts if k >= n}
+            order, est_i, basis[ctrl] = _needed_from(devs, tol, _deep_count(n))
+            r["order"][idx], r["needed"][idx] = order, est_i
+            # over the probes that converge; the basis counts those that do not
+            fin = est_i[np.isfinite(est_i)]
+            est = float(basis[ctrl].get("measured", fin.max() if fin.size else math.inf))
             needed[ctrl] = int(math.ceil(est)) if math.isfinite(est) else None
         if log and deep is not None:
             rb = r["resolved_beyond"]
@@ -545,10 +556,8 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
                                                if rb.any() else "")
                 + (f", their RMSEs within {float(r['deep_rmse_diff_um'][rb].max()):.3g} um of the deep reference's"
                    if rb.any() else "")
-                + ((f"; {tol:g} um would take about {needed[ctrl]} substeps by their convergence from "
-                    f"{chosen[ctrl]} to {2 * chosen[ctrl]}" if needed[ctrl] is not None else
-                    f"; some of them do not converge from {chosen[ctrl]} to {2 * chosen[ctrl]} substeps "
-                    f"(order below {MIN_ORDER:g})") if rb.any() else "") + f"; {int(r['ill'].sum())} stay ill-conditioned")
+                + ("; " + needed_text(tol, needed[ctrl], basis[ctrl]) if rb.any() else "")
+                + f"; {int(r['ill'].sum())} stay ill-conditioned")
         for c in list(cache):  # this controller's runs are no longer needed
             if c[0] == ctrl:
                 del cache[c]
@@ -585,8 +594,10 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
         "deep_substeps": {c: _deep_count(chosen[c]) for c in spec.controllers},
         "n_resolved": {c: int(report[c]["resolved"].sum()) for c in spec.controllers},
         "n_resolved_beyond": {c: int(report[c]["resolved_beyond"].sum()) for c in spec.controllers},
-        # the count that would bring them within the tolerance, by their order over one doubling
+        # the count that would bring them within the tolerance: measured at a count the check ran,
+        # or extrapolated by their order between two of them (``substeps_needed_basis``)
         "substeps_needed_estimate": needed,
+        "substeps_needed_basis": basis,
         "resolved_beyond_max_um": {c: _json_float(report[c]["deep_dev_um"][report[c]["resolved_beyond"]].max())
                                    if report[c]["resolved_beyond"].any() else None for c in spec.controllers},
         # the metric moves far less than the worst instant of the position (module docstring)
@@ -597,6 +608,43 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
         "perturbation": f"{REF_FACTOR}n+1 substeps against {REF_FACTOR}n", "sensors": "quantiser and sensor noise off", "seconds": round(time.perf_counter() - t0, 2),
         "probes": probes_out,
     }
+
+
+def _needed_from(devs: dict, tol: float, deep: int):
+    """(order, count per probe, basis) from deviations ``devs`` {count: (probes,) um} against the deep
+    reference at ``deep`` substeps, of probes beyond ``tol`` at the smallest count.
+
+    A probe within ``tol`` at some count no larger than a quarter of ``deep`` needs that count
+    (measured; the basis says "measured" where one such count holds all of them). Otherwise its
+    order p between the largest such count kb and the largest ka <= kb / 2 is extrapolated:
+    kb (dev(kb) / tol)^(1/p), infinite where p < ``MIN_ORDER`` (in float32, rounding that no
+    count removes). A quarter, because the deep reference's own error is then at most
+    (1/4)^p of the count's; over the largest baseline the check offers, because a chattering probe
+    converges slowest at the smallest counts (sweeps/monte_carlo.toml, benchmarks/RESULTS.md,
+    session 33). ``basis``: {"measured": count} where one count holds them all, else
+    {"counts": [ka, kb], "min_order": MIN_ORDER, "probes": N, "not_converging": M}, M of the N
+    probes with no finite count; the caller's estimate is the largest finite one.
+    """
+    ks = sorted(k for k in devs if k <= deep // 4) or [min(devs)]
+    kb = ks[-1]
+    ka = max((k for k in ks if 2 * k <= kb), default=ks[0])
+    n_probes = len(devs[kb])
+    meas = np.full(n_probes, np.inf)
+    for k in reversed(ks):
+        meas = np.where(devs[k] <= tol, k, meas)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        order = (np.log(devs[ka] / np.maximum(devs[kb], 1e-300)) / np.log(kb / ka) if kb > ka
+                 else np.full(n_probes, np.nan))
+        extra = np.where(order >= MIN_ORDER, kb * (np.maximum(devs[kb], tol) / tol) ** (1.0 / np.maximum(order, MIN_ORDER)),
+                         np.inf)
+    est = np.where(np.isfinite(meas), meas, extra)
+    # measured only where one count holds every probe within (a probe's deviation need not fall
+    # monotonically with the count)
+    ok = [k for k in ks if (devs[k] <= tol).all()]
+    basis = ({"measured": int(ok[0])} if ok else
+             {"counts": [int(ka), int(kb)], "min_order": MIN_ORDER, "probes": int(n_probes),
+              "not_converging": int(np.sum(~np.isfinite(est)))})
+    return order, est, basis
 
 
 def _rows_of(deep: dict, rows: slice) -> dict:

@@ -171,6 +171,25 @@ def substeps_text(rec: dict) -> str:
     return ", ".join(f"{c} {n}" for c, n in by.items()) if len(set(by.values())) > 1 else str(rec.get("substeps"))
 
 
+def needed_text(tol: float, needed, basis) -> str:
+    """An accuracy record's estimate of the count that would meet the tolerance ``tol`` [um], in words:
+    ``needed`` (``substeps_needed_estimate[c]``) and ``basis`` (``substeps_needed_basis[c]``; absent
+    from records before session 33, whose estimate came from the order over one doubling)."""
+    if basis is None:
+        return (f"{tol:g} um would take about {needed} substeps by their convergence over one doubling"
+                if needed is not None else "no count found (order below 0.5 over one doubling)")
+    if "measured" in basis:
+        return f"{tol:g} um takes {needed} substeps (measured against the deep references)"
+    ka, kb = basis["counts"]
+    stalled, n = basis.get("not_converging", 0), basis.get("probes", 0)
+    not_conv = f"order below {basis['min_order']:g} from {ka} to {kb} substeps"
+    if needed is None:
+        return f"no count found: none of them converges ({not_conv})"
+    return (f"{tol:g} um would take about {needed} substeps by their convergence from {ka} to {kb}"
+            + (f", for {n - stalled} of them; {stalled} {'does' if stalled == 1 else 'do'} not converge ({not_conv})"
+               if stalled else ""))
+
+
 # --- parsing ---------------------------------------------------------------------
 
 

@@ -21,7 +21,7 @@ import numpy as np
 import pandas as pd
 
 from ..model.controllers import LABELS
-from ..experiments.spec import SCHEMA_VERSION, substeps_text
+from ..experiments.spec import SCHEMA_VERSION, needed_text, substeps_text
 from . import _figures as fig
 
 REQUIRED_COLUMNS = ("variation_id", "sample_id", "controller", "scenario", "rmse_mm", "diverged")
@@ -487,9 +487,9 @@ def _needed_text(acc: dict) -> str:
     est = {c: v for c, v in (acc.get("substeps_needed_estimate") or {}).items() if (acc.get("n_resolved_beyond") or {}).get(c)}
     if not est:
         return ""
-    return "; the tolerance would take about " + ", ".join(
-        f"{LABELS.get(c, c)} {v}" if v is not None else f"{LABELS.get(c, c)} no count found" for c, v in est.items()
-    ) + " substeps (estimated from each such probe's convergence over one doubling)"
+    basis = acc.get("substeps_needed_basis") or {}
+    return "; " + "; ".join(f"{LABELS.get(c, c)}: {needed_text(acc.get('tolerance_um'), v, basis.get(c))}"
+                            for c, v in est.items())
 
 
 def _accuracy_text(acc: dict) -> str:
