@@ -54,7 +54,7 @@ What the check assumes, and how it guards against being fooled:
   ``MIN_ORDER``; those below it are counted apart (in float32 that is rounding: a count does
   not help them). Before session 33 it used n and 2n
   alone, the counts where a chattering probe converges slowest, and overstated the count
-  (BSC on the default sweep: 496). Measured on
+  (BSC on the default sweep: 496, against 63 by the present rule). Measured on
   sweeps/monte_carlo.toml (benchmarks/RESULTS.md, sessions 32 and 33; `make sweep`, float32,
   two devices): at PID 2, BSC 3 and w/FC 4 substeps the old rule leaves 17, 19 and 19 probes
   out; 11, 19 and 19 of them converge, 8, 16 and 13 lie beyond 1 um, by up to 733, 492 and
