@@ -26,17 +26,15 @@ from __future__ import annotations
 
 import math
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ehss_jax.model import plant as plant_mod
 from ehss_jax.model.params import Params
 
 from _reference import Plant
+from test_reference_scipy import T, engine_open_loop
 
-T = 1e-3
 DURATION = 0.5  # s: two and a half periods, five reversals
 N = int(round(DURATION / T))
 U_AMP, U_FREQ = 10.0, 5.0  # V, Hz
@@ -52,30 +50,6 @@ def _params() -> Params:
 def _command() -> np.ndarray:
     k = np.arange(N, dtype=np.float64)
     return U_AMP * np.sign(np.cos(2.0 * math.pi * U_FREQ * k * T))  # a half segment first: centred on y = 0
-
-
-def _engine(prm: Params, us_seq, substeps: int) -> np.ndarray:
-    prm = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), prm)
-    h = T / substeps
-
-    @jax.jit
-    def run(us_seq):
-        x0 = plant_mod.initial_state(prm, jnp.float64)
-
-        def body(x, kus):
-            k, us = kus
-            t = k.astype(jnp.float64) * T
-
-            def sub(j, xs):
-                return plant_mod.substep(xs, us, t + j.astype(jnp.float64) * h, h, 0.0, prm, prm.plant.m)
-
-            x1 = jax.lax.fori_loop(0, substeps, sub, x)
-            return x1, x1
-
-        _, xs = jax.lax.scan(body, x0, (jnp.arange(N, dtype=jnp.int32), us_seq))
-        return jnp.concatenate([x0[None, :], xs], axis=0)
-
-    return np.asarray(run(jnp.asarray(us_seq)))
 
 
 @pytest.fixture(scope="module")
@@ -107,7 +81,8 @@ def test_engine_tracks_the_constrained_reference_and_converges_faster_than_first
     xs, _, _ = reference
     prm = _params()
     us = _command()
-    err = {n: float(np.max(np.abs(_engine(prm, us, n)[:, 0] - xs[:, 0]))) for n in (4, 10, 16)}
+    err = {n: float(np.max(np.abs(np.asarray(engine_open_loop(prm, jnp.asarray(us), n))[:, 0] - xs[:, 0])))
+           for n in (4, 10, 16)}
     print(f"\n[cavitation] max |dy| against the constrained reference: "
           + ", ".join(f"{n} substeps {e * 1e6:.4g} um" for n, e in err.items()))
     assert err[10] <= TOL_Y, f"10 substeps: max |dy| = {err[10]:.3e} m > {TOL_Y:g} m"

@@ -27,6 +27,7 @@ Run with ``pytest -s`` to see the achieved errors.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 
@@ -71,12 +72,13 @@ def _open_loop_command() -> np.ndarray:
 # --- engine side -------------------------------------------------------------
 
 
-@jax.jit
-def _engine_open_loop(prm: Params, us_seq):
-    """States at t_k = k T, k = 0..N (N+1 rows), command us_seq[k] held over sample k."""
+@functools.partial(jax.jit, static_argnames="substeps")
+def engine_open_loop(prm: Params, us_seq, substeps: int = SUBSTEPS):
+    """States at t_k = k T, k = 0..len(us_seq) (one more row than commands), command us_seq[k]
+    held over sample k (also the open-loop engine of tests/test_cavitation_reference.py)."""
     prm = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), prm)
     x0 = plant_mod.initial_state(prm, jnp.float64)
-    h = T / SUBSTEPS
+    h = T / substeps
 
     def body(x, kus):
         k, us = kus
@@ -85,7 +87,7 @@ def _engine_open_loop(prm: Params, us_seq):
         def sub(j, xs):
             return plant_mod.substep(xs, us, t + j.astype(jnp.float64) * h, h, 0.0, prm, prm.plant.m)
 
-        x1 = jax.lax.fori_loop(0, SUBSTEPS, sub, x)
+        x1 = jax.lax.fori_loop(0, substeps, sub, x)
         return x1, x1
 
     ks = jnp.arange(us_seq.shape[0], dtype=jnp.int32)
@@ -232,7 +234,7 @@ def test_open_loop_matches_stiff_reference(case):
     prm = _params(case)
     us_seq = _open_loop_command()
     t0 = time.perf_counter()
-    eng = np.asarray(_engine_open_loop(prm, jnp.asarray(us_seq)))
+    eng = np.asarray(engine_open_loop(prm, jnp.asarray(us_seq)))
     t1 = time.perf_counter()
     ref, tr = _reference_open_loop(prm, us_seq)
     t2 = time.perf_counter()
