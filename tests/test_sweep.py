@@ -194,6 +194,37 @@ def test_different_spec_is_refused_unless_overwrite(tmp_path, capsys):
     assert meta["seed"] == 6
 
 
+@pytest.mark.parametrize("written_by", [1, None])  # None: an identity from before the field existed
+def test_dataset_of_another_engine_revision_is_refused_before_any_work(tmp_path, capsys, monkeypatch, written_by):
+    from ehss_jax.experiments import accuracy, sweep
+    from ehss_jax.simulate import ENGINE_REVISION
+
+    a = write_spec(tmp_path, name="a.toml", text=SPEC.replace("substeps = 4", 'substeps = "auto"'))
+    out = tmp_path / "out"
+    assert cli.main(["sweep", str(a), "--out", str(out), "--quiet"]) == 0
+    ident = json.loads((out / "_dataset.json").read_text())
+    assert ident["engine_revision"] == ENGINE_REVISION
+    if written_by is None:
+        del ident["engine_revision"]
+    else:
+        ident["engine_revision"] = written_by
+    (out / "_dataset.json").write_text(json.dumps(ident))
+    (out / "part-000001.parquet").unlink()  # a resume would simulate this chunk with today's engine
+    before = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
+
+    def no_work(*a, **k):
+        raise AssertionError("the refusal must come before the accuracy check and the simulation")
+    monkeypatch.setattr(accuracy, "choose_substeps", no_work)
+    monkeypatch.setattr(sweep, "run_blocks", no_work)
+    assert cli.main(["sweep", str(a), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert f"engine revision 1, this ehss_jax is revision {ENGINE_REVISION}" in err and "--overwrite" in err
+    assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == before  # nothing written
+    monkeypatch.undo()
+    assert cli.main(["sweep", str(a), "--out", str(out), "--quiet", "--overwrite"]) == 0
+    assert json.loads((out / "_dataset.json").read_text())["engine_revision"] == ENGINE_REVISION
+
+
 def _devices_env(n: int) -> dict:
     """XLA_FLAGS of this process (ehss_jax's CPU defaults included) with n host devices."""
     flags = re.sub(r"--xla_force_host_platform_device_count=\d+", "", os.environ.get("XLA_FLAGS", ""))

@@ -131,36 +131,52 @@ def read_identity(out_dir: Path) -> dict | None:
 def prepare(out_dir: Path, identity: dict, overwrite: bool, clear: bool = True) -> None:
     """Make ``out_dir`` ready for a run of the dataset described by ``identity``.
 
-    A directory holding the same dataset (same spec hash and chunk size) is resumed,
-    unless ``overwrite``. A different one is refused unless ``overwrite``. ``overwrite``
-    removes the parts first, whichever dataset they belong to (only where ``clear``: in a
-    multi-process run only process 0 clears).
+    A directory holding the same dataset (same spec hash, chunk size and engine revision) is
+    resumed, unless ``overwrite``. A different one is refused unless ``overwrite``
+    (:func:`mismatch` says why). ``overwrite`` removes the parts first, whichever dataset they
+    belong to (only where ``clear``: in a multi-process run only process 0 clears).
 
     Raises:
         DatasetMismatch: with a message saying what differs.
     """
-    existing = read_identity(out_dir)
-    leftovers = out_dir.is_dir() and any(PART_RE.match(p.name) for p in out_dir.iterdir())
-    if existing is not None or leftovers:
-        same = existing is not None and existing.get("spec_hash") == identity["spec_hash"] and \
-            existing.get("chunk_size") == identity["chunk_size"]
-        if not same or overwrite:
-            if not overwrite:
-                if existing is None:
-                    why = "it holds part files but no _dataset.json"
-                elif existing.get("spec_hash") != identity["spec_hash"]:
-                    why = (f"it holds dataset '{existing.get('name')}' of spec hash {existing.get('spec_hash')}, "
-                           f"this spec's hash is {identity['spec_hash']}")
-                else:
-                    why = (f"it was written with chunk_size {existing.get('chunk_size')}, this run uses "
-                           f"{identity['chunk_size']} (pass --chunk-size {existing.get('chunk_size')} to resume)")
-                raise DatasetMismatch(f"output directory '{out_dir}' holds a different dataset: {why}; "
-                                      "use --overwrite to replace it or --out to write elsewhere")
-            if clear:
-                clear_dataset(out_dir)
+    if not overwrite:
+        refuse_mismatch(out_dir, identity)
+    elif clear and out_dir.is_dir():
+        clear_dataset(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     if read_identity(out_dir) != identity:
         atomic_write_bytes(out_dir / DATASET_FILE, (json.dumps(identity, indent=2) + "\n").encode())
+
+
+def mismatch(existing: dict | None, identity: dict) -> str | None:
+    """Why a directory whose identity is ``existing`` cannot be resumed as ``identity`` (None: it can)."""
+    if existing is None:
+        return "it holds part files but no _dataset.json"
+    if existing.get("spec_hash") != identity["spec_hash"]:
+        return (f"it holds dataset '{existing.get('name')}' of spec hash {existing.get('spec_hash')}, "
+                f"this spec's hash is {identity['spec_hash']}")
+    if existing.get("chunk_size") != identity["chunk_size"]:
+        return (f"it was written with chunk_size {existing.get('chunk_size')}, this run uses "
+                f"{identity['chunk_size']} (pass --chunk-size {existing.get('chunk_size')} to resume)")
+    # identities written before the field existed are revision 1
+    old, new = existing.get("engine_revision", 1), identity.get("engine_revision", 1)
+    if old != new:
+        return (f"its rows were simulated by engine revision {old}, this ehss_jax is revision {new}, and a "
+                "resume would mix rows of two integrators")
+    return None
+
+
+def refuse_mismatch(out_dir: Path, identity: dict) -> None:
+    """Raise :class:`DatasetMismatch` where ``out_dir`` holds a dataset other than ``identity``'s
+    (or parts without an identity); nothing where it is empty, absent or the same dataset."""
+    existing = read_identity(out_dir)
+    leftovers = out_dir.is_dir() and any(PART_RE.match(p.name) for p in out_dir.iterdir())
+    if existing is None and not leftovers:
+        return
+    why = mismatch(existing, identity)
+    if why is not None:
+        raise DatasetMismatch(f"output directory '{out_dir}' holds a different dataset: {why}; "
+                              "use --overwrite to replace it or --out to write elsewhere")
 
 
 def clear_dataset(out_dir: Path) -> None:

@@ -38,7 +38,7 @@ import pyarrow as pa
 from .._version import __version__
 from . import accuracy, store
 from ..model.metrics import Metrics
-from ..simulate import TRAJ_FIELDS, run_blocks
+from ..simulate import ENGINE_REVISION, TRAJ_FIELDS, run_blocks
 from .spec import SCHEMA_VERSION, Spec, substeps_text
 from .variations import column_names, plant_samples, rows, setup_from_columns, shared_columns
 
@@ -70,7 +70,7 @@ def default_out_dir(spec: Spec) -> Path:
 def identity(spec: Spec, chunk_size: int) -> dict:
     return {
         "schema_version": SCHEMA_VERSION, "name": spec.name, "spec_hash": spec.hash, "chunk_size": chunk_size,
-        "n_rows": spec.n_rows, "n_chunks": len(plan_chunks(spec, chunk_size)), "spec": spec.text,
+        "engine_revision": ENGINE_REVISION, "n_rows": spec.n_rows, "n_chunks": len(plan_chunks(spec, chunk_size)), "spec": spec.text,
         "grid_blocks": [{"map": name, "axes": [{"param": p, "kind": k, "n": len(v), "min": float(v.min()),
                                                 "max": float(v.max())} for p, k, v in g]} for name, g in spec.blocks],
         "distributions": [{"param": p, "dist": d.kind, **d.args} for p, d in spec.dists],
@@ -258,6 +258,8 @@ def run_sweep(spec: Spec, out_dir: Path | None = None, overwrite: bool = False, 
     devices = jax.local_devices() if devices is None else list(devices)
     check_fit(spec, len(devices))
     ident = identity(spec, chunk_size)
+    if not overwrite:  # a directory that cannot be resumed is refused before the accuracy check and any compile
+        store.refuse_mismatch(out_dir, ident)
     # the chunks a resume would skip need no program (a stale dataset fails in store.prepare)
     skip = set() if overwrite else store.finished_chunks(out_dir)
     ahead = [c for c in plan_chunks(spec, chunk_size) if c.index % num_processes == process_id and c.index not in skip]
@@ -344,8 +346,8 @@ def _accuracy(spec: Spec, out_dir: Path, ident: dict, overwrite: bool, devices, 
     ``overwrite``, chooses the count, with the old dataset's worst rows among the probes.
     """
     existing = store.read_identity(out_dir)
-    resuming = not overwrite and existing is not None and existing.get("spec_hash") == ident["spec_hash"] and \
-        existing.get("chunk_size") == ident["chunk_size"] and "accuracy" in existing
+    resuming = not overwrite and existing is not None and store.mismatch(existing, ident) is None and \
+        "accuracy" in existing
     worst = accuracy.worst_rows(out_dir, spec) if existing is not None and \
         existing.get("spec_hash") == ident["spec_hash"] else None
     if resuming:
