@@ -217,6 +217,13 @@ def test_tuning_lowers_the_loss(cvar_pid_run):
     assert a["gains_after"]["kp"] > 60.0  # a weak P-loop needs more gain
     assert a["evaluations"] <= 40  # the budget holds, a gradient counted at its nominal price
     assert len(hist) == a["steps_run"] + 1 and np.isfinite(hist["train_loss"]).all()
+    # every forward pass records its diverged runs (tune's forward program), and at the start
+    # gains the count is the one the start row has from its own evaluation
+    fwd = hist[hist["kind"] == "forward"]
+    assert len(fwd) and np.isfinite(fwd["n_diverged"]).all() and (fwd["n_diverged"] >= 0).all()
+    gain_cols = [c for c in hist.columns if c.startswith("gain.")]
+    at_start = fwd[np.isclose(fwd[gain_cols], hist[gain_cols].iloc[:1], rtol=1e-12, atol=0).all(axis=1)]
+    assert len(at_start) and (at_start["n_diverged"] == hist["n_diverged"].iloc[0]).all()
     assert hist["best_train_loss"].is_monotonic_decreasing
     assert hist["train_loss"].min() == pytest.approx(a["loss_after"], rel=1e-6)
     assert hist["val_loss"].notna().sum() >= 3

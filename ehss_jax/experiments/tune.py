@@ -903,8 +903,13 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
             seen.pop(next(iter(seen)))
         seen[np.asarray(phi, float).tobytes()] = (float(v), np.asarray(needed), np.asarray(tail_rows))
 
+    # phi bytes -> diverged training runs, for every point a forward pass evaluated: the history's
+    # n_diverged (a trial that sends a tail run to the divergence penalty jumps by penalty / tail)
+    diverged_at = {}
+
     def f_train(phi):
         v, aux = fwd_train_c(jnp.asarray(phi, dtype), train)
+        diverged_at[np.asarray(phi, float).tobytes()] = float(aux["n_diverged"])
         if has_tail:
             remember(phi, v, aux["rows"]["needed"], aux["rows"]["tail"])
         return float(v)
@@ -916,6 +921,8 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
         def f_many(phis):
             vs, aux = many_c(jnp.asarray(phis, dtype), train)
             vs = np.asarray(vs)
+            for phi, nd in zip(phis, np.asarray(aux["n_diverged"])):
+                diverged_at[np.asarray(phi, float).tobytes()] = float(nd)
             if has_tail:  # one transfer per array, not one slice per point
                 needed, tails = np.asarray(aux["rows"]["needed"]), np.asarray(aux["rows"]["tail"])
                 for i, phi in enumerate(phis):
@@ -1038,7 +1045,8 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
                 "n_diverged": start_train["n_diverged"], **{f"gain.{n}": cfg.init[n] for n in cfg.gains}}]
     for i, h in enumerate(problem.history, 1):
         row = {k: v for k, v in h.items() if k != "phi"}
-        history.append({"step": i, "val_loss": math.nan, "n_diverged": math.nan, **row,
+        history.append({"step": i, "val_loss": math.nan,
+                        "n_diverged": diverged_at.get(np.asarray(h["phi"], float).tobytes(), math.nan), **row,
                         **{f"gain.{n}": float(np.exp(h["phi"][j])) for j, n in enumerate(cfg.gains)}})
     best_step = next((r["step"] for r in history if r["train_loss"] == problem.best_f), 0)
     after = _accuracy_after(spec, cfg.controller, gains, log=None if quiet else log)
