@@ -37,7 +37,7 @@ from .model.references import reference
 TWO_PI = 2.0 * jnp.pi
 
 # Bumped whenever the engine's numbers change for the same inputs, so that a dataset's rows never
-# mix two integrators (a resume across revisions is refused: experiments.store.prepare).
+# mix two integrators (a resume across revisions is refused: experiments.store.mismatch).
 # 1: through session 32; 2: the plant's RK stages see pressures clipped to [0, Ps] (d161f82),
 # which moves every row whose chambers reach a rail.
 ENGINE_REVISION = 2

@@ -70,7 +70,8 @@ def default_out_dir(spec: Spec) -> Path:
 def identity(spec: Spec, chunk_size: int) -> dict:
     return {
         "schema_version": SCHEMA_VERSION, "name": spec.name, "spec_hash": spec.hash, "chunk_size": chunk_size,
-        "engine_revision": ENGINE_REVISION, "n_rows": spec.n_rows, "n_chunks": len(plan_chunks(spec, chunk_size)), "spec": spec.text,
+        "engine_revision": ENGINE_REVISION, "n_rows": spec.n_rows, "n_chunks": len(plan_chunks(spec, chunk_size)),
+        "spec": spec.text,
         "grid_blocks": [{"map": name, "axes": [{"param": p, "kind": k, "n": len(v), "min": float(v.min()),
                                                 "max": float(v.max())} for p, k, v in g]} for name, g in spec.blocks],
         "distributions": [{"param": p, "dist": d.kind, **d.args} for p, d in spec.dists],
@@ -260,7 +261,7 @@ def run_sweep(spec: Spec, out_dir: Path | None = None, overwrite: bool = False, 
     ident = identity(spec, chunk_size)
     if not overwrite:  # a directory that cannot be resumed is refused before the accuracy check and any compile
         store.refuse_mismatch(out_dir, ident)
-    # the chunks a resume would skip need no program (a stale dataset fails in store.prepare)
+    # the chunks a resume would skip need no program (a stale dataset was refused just above)
     skip = set() if overwrite else store.finished_chunks(out_dir)
     ahead = [c for c in plan_chunks(spec, chunk_size) if c.index % num_processes == process_id and c.index not in skip]
     with _compiling_ahead(spec, ahead, devices):
