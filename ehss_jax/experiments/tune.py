@@ -894,22 +894,25 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
     fwd_train_c, fwd_val_c = fwd_train(), fwd_val()
     mem = {"step_bytes": max(_memory(grad_prog()) or 0, _memory(dir_prog()) or 0) if dir_prog else
            (_memory(grad_prog()) if gradient_based else None), "forward_bytes": _memory(fwd_train_c)}
-    seen = {}  # phi bytes -> (loss, needed runs, tail runs) of recent forward passes
+    def key(phi):  # a point's key in the caches below: its float64 bytes
+        return np.asarray(phi, float).tobytes()
+
+    seen = {}  # key -> (loss, needed runs, tail runs) of recent forward passes
     tail_stats = {"gradients_from_tail": 0, "gradients_whole_batch": 0}
     has_tail = gradient_based and tail is not None
 
     def remember(phi, v, needed, tail_rows):
         if len(seen) > 64:  # as long as optimisers.Problem remembers a loss, so a gradient there plans from it
             seen.pop(next(iter(seen)))
-        seen[np.asarray(phi, float).tobytes()] = (float(v), np.asarray(needed), np.asarray(tail_rows))
+        seen[key(phi)] = (float(v), np.asarray(needed), np.asarray(tail_rows))
 
-    # phi bytes -> diverged training runs, for every point a forward pass evaluated: the history's
+    # key -> diverged training runs, for every point a forward pass evaluated: the history's
     # n_diverged (a trial that sends a tail run to the divergence penalty jumps by penalty / tail)
     diverged_at = {}
 
     def f_train(phi):
         v, aux = fwd_train_c(jnp.asarray(phi, dtype), train)
-        diverged_at[np.asarray(phi, float).tobytes()] = float(aux["n_diverged"])
+        diverged_at[key(phi)] = float(aux["n_diverged"])
         if has_tail:
             remember(phi, v, aux["rows"]["needed"], aux["rows"]["tail"])
         return float(v)
@@ -922,7 +925,7 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
             vs, aux = many_c(jnp.asarray(phis, dtype), train)
             vs = np.asarray(vs)
             for phi, nd in zip(phis, np.asarray(aux["n_diverged"])):
-                diverged_at[np.asarray(phi, float).tobytes()] = float(nd)
+                diverged_at[key(phi)] = float(nd)
             if has_tail:  # one transfer per array, not one slice per point
                 needed, tails = np.asarray(aux["rows"]["needed"]), np.asarray(aux["rows"]["tail"])
                 for i, phi in enumerate(phis):
@@ -931,7 +934,7 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
 
     def plan(phi):
         """(loss, [(idx, keep)]) from the forward pass at phi, or None where none was kept."""
-        hit = seen.get(np.asarray(phi, float).tobytes()) if has_tail else None
+        hit = seen.get(key(phi)) if has_tail else None
         return (hit[0], hit[2], plan_chunks(hit[1], m_rows)) if hit is not None else None
 
     def grad_cost_of(phi, alt=False):
@@ -1046,7 +1049,7 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
     for i, h in enumerate(problem.history, 1):
         row = {k: v for k, v in h.items() if k != "phi"}
         history.append({"step": i, "val_loss": math.nan,
-                        "n_diverged": diverged_at.get(np.asarray(h["phi"], float).tobytes(), math.nan), **row,
+                        "n_diverged": diverged_at.get(key(h["phi"]), math.nan), **row,
                         **{f"gain.{n}": float(np.exp(h["phi"][j])) for j, n in enumerate(cfg.gains)}})
     best_step = next((r["step"] for r in history if r["train_loss"] == problem.best_f), 0)
     after = _accuracy_after(spec, cfg.controller, gains, log=None if quiet else log)
