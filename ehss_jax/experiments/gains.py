@@ -131,7 +131,8 @@ _shipped = default_gains  # paper()'s argument shadows the function's name
 # What of a tuning run's summary is the provenance of its gains (the rest is in its summary.json).
 PROVENANCE = ("procedure", "spec", "spec_hash", "seed", "method", "loss", "tuned", "budget_s", "max_evals",
               "evaluations", "closed_loops_spent", "train_runs", "validation_runs", "loss_before", "loss_after",
-              "validation_before", "validation_after", "n_diverged_after", "substeps", "date", "ehss_jax", "jax")
+              "validation_before", "validation_after", "n_diverged_after", "substeps", "date", "ehss_jax", "jax",
+              "engine_revision")
 
 
 def merge_gains_files(paths, note: str = "", pick: str | None = None) -> dict:

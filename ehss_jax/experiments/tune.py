@@ -74,7 +74,7 @@ from .._version import __version__
 from .gains import write_gains_file
 from ..model.params import FIELDS, GAINS_TYPES, SimConfig, suggest
 from ..model.sensors import quantiser_as_noise
-from ..simulate import evaluate
+from ..simulate import ENGINE_REVISION, evaluate
 from . import schema
 from .schema import Key, SpecError, check, check_table
 from .spec import Spec
@@ -1077,6 +1077,7 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
         "wall_s": wall, "compile_s": compile_s, "peak_bytes_step": mem["step_bytes"],
         "peak_bytes_forward": mem["forward_bytes"], "gains_before": {n: cfg.init[n] for n in cfg.gains},
         "gains_after": tuned, "spec_hash": spec.hash, "ehss_jax": __version__, "jax": jax.__version__,
+        "engine_revision": ENGINE_REVISION,
         "date": datetime.date.today().isoformat(), "train_runs": n_train, "validation_runs": n_val,
         "validations": [{k: v for k, v in r.items() if k != "phi"} for r in validations],
         "n_diverged_after": end_train["n_diverged"], "substeps": spec.run_substeps, **started,
