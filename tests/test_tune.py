@@ -14,6 +14,7 @@ from ehss_jax import cli
 from ehss_jax.experiments.spec import SpecError, parse_spec
 from ehss_jax.experiments.gains import merge_gains_files
 from ehss_jax.experiments.tune import make_batch, make_loss, make_runs, run_tune, tune_config
+from ehss_jax.simulate import ENGINE_REVISION
 
 GAINS = {"pid": ["kp", "ki", "kd"], "bsc": ["k1", "k2", "k3"], "wfc": ["k1", "k2s1", "k3s1", "kI", "gamma1", "G4"]}
 
@@ -479,7 +480,6 @@ def test_tuned_gains_file_round_trips_into_table(tmp_path, capsys):
     data = json.loads(gains_file.read_text())
     assert set(data) == {"bsc", "_meta"} and data["bsc"]["k1"] == pytest.approx(info["gains_after"]["k1"])
     # gains tuned on one integrator are that integrator's: the file says which (ehss_jax.simulate)
-    from ehss_jax.simulate import ENGINE_REVISION
     assert data["_meta"]["engine_revision"] == ENGINE_REVISION == info["engine_revision"]
     merged = merge_gains_files([gains_file])
     assert merged["_meta"]["controllers"]["bsc"]["engine_revision"] == ENGINE_REVISION
