@@ -287,3 +287,56 @@ def test_cmaes_population_in_batched_passes_takes_the_same_path():
     assert [h["phi"].tobytes() for h in bat.history] == [h["phi"].tobytes() for h in seq.history]
     assert bat.evals == seq.evals == bat.n_forward
     np.testing.assert_array_equal(bat.best_phi, seq.best_phi)
+
+
+@pytest.fixture
+def no_hang():
+    """A failing run here is an endless loop: end it after 60 s instead of hanging the suite."""
+    import signal
+
+    def fail(*_):
+        raise TimeoutError("the method did not stop")
+
+    old = signal.signal(signal.SIGALRM, fail)
+    signal.alarm(60)
+    yield
+    signal.alarm(0)
+    signal.signal(signal.SIGALRM, old)
+
+
+def test_nelder_mead_on_a_flat_loss_spends_its_budget_instead_of_repeating_itself(no_hang):
+    # A flat loss (every run diverged: the penalty everywhere) never improves the incumbent, so
+    # each restart began where the last one did; the deterministic simplex then retraced the same
+    # points, all still cached, none charged, and the run never ended (robust_bsc seed 12,
+    # session 35). A restart that follows no improvement now turns its simplex.
+    calls = {"f": 0}
+
+    def flat(x):
+        calls["f"] += 1
+        return 100.0
+
+    # in two gains one run from the axis-aligned simplex takes 55 points, fewer than the 64 the
+    # problem keeps: the restart's whole path was cached
+    p = problem(flat, None, 2, max_evals=200)
+    assert opt.run("nelder-mead", p, 0, SETTINGS) == "budget spent"
+    assert p.evals == calls["f"] == 200
+    # the restarts went elsewhere: more points than one run's 55
+    assert len({tuple(h["phi"]) for h in p.history}) > 150
+
+
+def test_a_method_that_only_revisits_evaluated_points_is_stopped(no_hang, monkeypatch):
+    f, fg, calls = quadratic([1.0], [1.0])
+
+    def revisiting(p, rng, settings):
+        while True:
+            p.value(np.array([0.5]))  # evaluated once, then looked up for ever
+
+    monkeypatch.setitem(opt.RUNNERS, "random", revisiting)
+    p = problem(f, fg, 1, max_evals=50)
+    p.max_revisits = 1000
+    assert opt.run("random", p, 0, SETTINGS).startswith("stalled")
+    assert calls["f"] == 1 and p.evals == 1
+    # with a wall-time budget, the clock stops a revisiting method at its budget
+    p = problem(f, fg, 1, max_evals=None, budget_s=0.2)
+    assert opt.run("random", p, 0, SETTINGS) in ("budget spent", "stalled (it only revisits points already evaluated)")
+    assert p.elapsed < 30

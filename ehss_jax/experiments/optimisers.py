@@ -12,7 +12,8 @@ Methods (``METHODS``):
 
 * ``gradient``: windowed-sensitivity quasi-Newton descent, steps accepted on the true loss (below).
 * ``adam``: Adam (optax) on full-horizon gradients, the earlier tuner, kept to compare.
-* ``nelder-mead``: scipy's Nelder-Mead, restarted from the incumbent when it converges.
+* ``nelder-mead``: scipy's Nelder-Mead, restarted from the incumbent when it converges (the
+  simplex turned where the last run did not improve it).
 * ``cmaes``: CMA-ES (the ``cma`` package, bounded), restarted when it stops.
 * ``random``: log-uniform random search over the box.
 
@@ -95,6 +96,11 @@ class Exhausted(Exception):
     """The budget is spent."""
 
 
+class Stalled(Exhausted):
+    """The method only revisits points it has evaluated: nothing new is computed, so no budget is
+    spent and it would never stop by itself (:attr:`Problem.max_revisits`)."""
+
+
 #: points per batched forward pass (``Problem.f_many``): a line search's trials at 1, 2 and 4 times its step
 TRIALS = 3
 
@@ -154,6 +160,12 @@ class Problem:
     _recent: dict = field(default_factory=dict)  # phi bytes -> training loss, the latest evaluations
     _next_ck_s: float = 0.0
     _next_ck_e: float = 0.0
+    # A lookup of a point evaluated lately costs nothing, so a method whose path repeats itself
+    # (Nelder-Mead restarted from an incumbent it cannot improve, on a flat or rough loss) would
+    # spin without ever meeting an evaluation budget. This many lookups in a row with no new
+    # evaluation stop it (Stalled); a wall-time budget is checked at every lookup as well.
+    max_revisits: int = 20_000
+    _revisits: int = 0
 
     def start(self):
         if self.budget_s is None and self.max_evals is None:
@@ -197,17 +209,28 @@ class Problem:
         was evaluated lately (the loss is deterministic: nothing is computed or charged)."""
         phi = self.clip(phi)
         if self._start_value is not None and np.array_equal(phi, self._start_value[0]):
+            self._revisit()
             return self._start_value[1]  # the chosen start, already paid for (``run``)
         key = phi.tobytes()
         if key in self._recent:
+            self._revisit()
             return self._recent[key]
         self._charge(1.0)
+        self._revisits = 0
         v = float(self.f(phi))
         self.evals += 1.0
         self.n_forward += 1
         v = self._seen(phi, v, "forward")
         self._remember(key, v)
         return v
+
+    def _revisit(self):
+        """A lookup instead of an evaluation: free, but the clock runs, and endless ones stop the method."""
+        self._revisits += 1
+        if self._revisits > self.max_revisits:
+            raise Stalled
+        if self.budget_s is not None and self.elapsed >= self.budget_s:
+            raise Exhausted
 
     def _remember(self, key, v):
         """Keep the loss of a lately evaluated point (bytes of phi), the oldest dropped past 64."""
@@ -263,6 +286,7 @@ class Problem:
         else:
             cost = self.grad_cost_alt if alt and self.grad_cost_alt is not None else self.grad_cost
         self._charge(cost)
+        self._revisits = 0
         v, g = (self.fg_alt if alt else self.fg)(phi, window)
         g = np.asarray(g, dtype=float)
         g = np.where(np.isfinite(g), g, 0.0)
@@ -431,17 +455,30 @@ def adam(p: Problem, rng, settings: dict):
 
 def nelder_mead(p: Problem, rng, settings: dict):
     """scipy Nelder-Mead in log-gain space (clipped to the box), initial simplex +-0.5 per gain,
-    restarted from the incumbent whenever it converges."""
+    restarted from the incumbent whenever it converges.
+
+    A restart from an incumbent the last run did not improve would repeat that run point for
+    point (the method is deterministic), spending the budget on points already seen, or
+    nothing at all where they are still cached. Its simplex is therefore turned by a random
+    rotation (from ``rng``, so reproducible); the first run, and restarts after an
+    improvement, keep the axis-aligned simplex."""
     from scipy.optimize import minimize
 
     x0 = p.clip(p.phi0)
     k = len(x0)
+    axes = np.eye(k)
     while True:
-        simplex = np.vstack([x0] + [p.clip(x0 + 0.5 * np.eye(k)[i] * (1 if x0[i] + 0.5 <= p.hi[i] else -1))
+        simplex = np.vstack([x0] + [p.clip(x0 + 0.5 * axes[i] * (1 if x0[i] + 0.5 * axes[i, i] <= p.hi[i] else -1))
                                     for i in range(k)])
+        before = p.best_f
         minimize(p.value, x0, method="Nelder-Mead",
                  options={"initial_simplex": simplex, "xatol": 1e-4, "fatol": 1e-7, "maxfev": 10**9})
         x0 = p.best_phi.copy()
+        if p.best_f < before:
+            axes = np.eye(k)
+        else:
+            q, r = np.linalg.qr(rng.normal(size=(k, k)))
+            axes = (q * np.sign(np.diag(r))).T  # rows: a uniformly random orthonormal frame
 
 
 def cmaes(p: Problem, rng, settings: dict):
@@ -485,5 +522,7 @@ def run(method: str, problem: Problem, seed: int, settings: dict) -> str:
             problem.phi0 = cands[problem.start_index]
             problem._start_value = (problem.phi0, problem.start_losses[problem.start_index])
         return RUNNERS[method](problem, np.random.default_rng(seed), settings)
+    except Stalled:
+        return "stalled (it only revisits points already evaluated)"
     except Exhausted:
         return "budget spent"
