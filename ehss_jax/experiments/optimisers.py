@@ -185,6 +185,7 @@ class Problem:
         if (self.budget_s is not None and self.elapsed >= self.budget_s) or \
                 (self.max_evals is not None and self.evals + cost > self.max_evals + 1e-9):
             raise Exhausted
+        self._revisits = 0  # an evaluation follows: the method is not only revisiting
 
     def _seen(self, phi, value, kind, window=None, grad_norm=math.nan):
         value = float(value) if np.isfinite(value) else math.inf
@@ -216,7 +217,6 @@ class Problem:
             self._revisit()
             return self._recent[key]
         self._charge(1.0)
-        self._revisits = 0
         v = float(self.f(phi))
         self.evals += 1.0
         self.n_forward += 1
@@ -286,7 +286,6 @@ class Problem:
         else:
             cost = self.grad_cost_alt if alt and self.grad_cost_alt is not None else self.grad_cost
         self._charge(cost)
-        self._revisits = 0
         v, g = (self.fg_alt if alt else self.fg)(phi, window)
         g = np.asarray(g, dtype=float)
         g = np.where(np.isfinite(g), g, 0.0)
@@ -468,8 +467,9 @@ def nelder_mead(p: Problem, rng, settings: dict):
     k = len(x0)
     axes = np.eye(k)
     while True:
-        simplex = np.vstack([x0] + [p.clip(x0 + 0.5 * axes[i] * (1 if x0[i] + 0.5 * axes[i, i] <= p.hi[i] else -1))
-                                    for i in range(k)])
+        # a vertex past the box's upper bound goes the other way along its axis
+        simplex = np.vstack([x0] + [p.clip(x0 + 0.5 * a if np.all(x0 + 0.5 * a <= p.hi) else x0 - 0.5 * a)
+                                    for a in axes])
         before = p.best_f
         minimize(p.value, x0, method="Nelder-Mead",
                  options={"initial_simplex": simplex, "xatol": 1e-4, "fatol": 1e-7, "maxfev": 10**9})
