@@ -43,17 +43,24 @@ sweep-nominal: $(STAMP)
 
 # The shipped default gains (ehss_jax/data/robust_gains.json): each controller tuned by one
 # procedure over the Monte Carlo box (sweeps/robust_*.toml) with method gradient and with
-# nelder-mead at the same budget; per controller the lower validation loss is kept, with the
-# provenance of both. BSC runs before w/FC, whose candidate starts are BSC's designs.
-# About 13 minutes on 2 cores (13 min 4 s on 2026-12-15); reproducible bit for bit on one machine (the
-# budget counts evaluations; another CPU can round a gradient otherwise and take another path: RESULTS, session 18).
+# nelder-mead at the same budget. The gains shipped now are scored on the same spec and engine
+# (--method none) and listed first: per controller the lowest validation loss is kept, with the
+# provenance of every candidate, and a rerun replaces a shipped design only where it validates
+# better (a rerun on another engine revision or machine can take another path and come out
+# worse: benchmarks/RESULTS.md, session 35). BSC runs before w/FC, whose candidate starts are
+# BSC's designs. About 13 minutes on 2 cores (13 min 4 s on 2026-12-15); reproducible bit for bit
+# on one machine (the budget counts evaluations; another CPU can round a gradient otherwise and
+# take another path: RESULTS, session 18).
 robust-gains: $(STAMP)
 	for c in pid bsc wfc; do for m in gradient nelder-mead; do \
 		$(BIN)/ehss tune sweeps/robust_$$c.toml --quiet --method $$m --out results/robust/robust_$$c/$$m || exit 1; \
-	done; done
-	$(BIN)/ehss merge-gains --pick validation $(foreach c,pid bsc wfc,$(foreach m,gradient nelder-mead,results/robust/robust_$(c)/$(m)/gains.json)) \
+	done; \
+	$(BIN)/ehss tune sweeps/robust_$$c.toml --quiet --method none --gains robust --out results/robust/shipped/robust_$$c || exit 1; \
+	done
+	$(BIN)/ehss merge-gains --pick validation $(foreach c,pid bsc wfc,results/robust/shipped/robust_$(c)/gains.json \
+		$(foreach m,gradient nelder-mead,results/robust/robust_$(c)/$(m)/gains.json)) \
 		--out ehss_jax/data/robust_gains.json \
-		--note "make robust-gains: ehss tune sweeps/robust_{pid,bsc,wfc}.toml --method gradient|nelder-mead, the lower validation loss kept"
+		--note "make robust-gains: ehss tune sweeps/robust_{pid,bsc,wfc}.toml --method gradient|nelder-mead, and the gains shipped before scored by --method none; the lowest validation loss kept (the shipped one on a tie)"
 
 # Tune all three controllers by the same procedure, then Table 2 with the tuned gains.
 TUNED := results/tune/tune_pid/gains.json results/tune/tune_bsc/gains.json results/tune/tune_wfc/gains.json

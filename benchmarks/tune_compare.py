@@ -48,7 +48,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("specs", nargs="*", default=SPECS)
     ap.add_argument("--budget-s", type=float, default=None, help="wall-time budget per method (default: the spec's)")
-    ap.add_argument("--methods", default=",".join(METHODS))
+    ap.add_argument("--methods", default=",".join(m for m in METHODS if m != "none"))  # none tunes nothing
     ap.add_argument("--validation-n", type=int, default=None, help="held-out plants (default: the spec's)")
     ap.add_argument("--out", default="benchmarks/RESULTS.md")
     args = ap.parse_args(argv)

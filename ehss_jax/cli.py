@@ -94,7 +94,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("spec", metavar="SPEC.toml", help="tune specification (a sweep spec with a [tune] table)")
     p.add_argument("--method", choices=METHODS,
                    help="gradient (windowed, stability-informed sensitivities, line search on the true loss), "
-                        "adam, nelder-mead, cmaes or random; overrides tune.method (default gradient)")
+                        "adam, nelder-mead, cmaes, random, or none (score the start on the same training and "
+                        "validation plants, tuning nothing); overrides tune.method (default gradient)")
+    p.add_argument("--gains", metavar="FILE.json|robust|nominal", action="append", default=[],
+                   help="start from this gains file's or shipped set's gains (applied over the spec's, as for "
+                        "ehss sweep; default bounds are taken about them); its provenance goes into the summary")
     p.add_argument("--budget-s", type=float, metavar="S", help="wall-time budget after compilation [s]; "
                    "overrides tune.budget_s")
     p.add_argument("--max-evals", type=float, metavar="N", help="budget in training-batch evaluations (a gradient "
@@ -475,7 +479,7 @@ def cmd_sweep(args) -> int:
 def cmd_tune(args) -> int:
     from .experiments.tune import load_tune, run_tune, tune_overrides
 
-    spec, cfg = load_tune(args.spec)
+    spec, cfg = load_tune(args.spec, gains_files=args.gains)
     for name in ("budget_s", "max_evals"):
         v = getattr(args, name)
         if v is not None and not v > 0:

@@ -99,6 +99,13 @@ def test_pick_keeps_the_lower_validation_loss_and_records_every_candidate(tmp_pa
     pid = data["_meta"]["controllers"]["pid"]
     assert pid["method"] == "nelder-mead" and pid["source"] == str(b)
     assert pid["candidates_validation_after"] == {str(a): 0.4, str(b): 0.3}
+    # a tie keeps the earlier file: an incumbent listed first is replaced only by a better design
+    e = tmp_path / "e.json"
+    e.write_text(json.dumps({"pid": {"kp": 800.0}, "_meta": {"method": "none", "validation_after": 0.3}}))
+    rc, _, _ = run(capsys, "merge-gains", "--pick", "validation", str(e), str(b), "--out", str(out))
+    assert rc == 0 and json.loads(out.read_text())["pid"] == {"kp": 800.0}
+    rc, _, _ = run(capsys, "merge-gains", "--pick", "validation", str(e), str(a), str(b), "--out", str(out))
+    assert rc == 0 and json.loads(out.read_text())["_meta"]["controllers"]["pid"]["source"] == str(e)
     d = tmp_path / "d.json"
     d.write_text(json.dumps({"pid": {"kp": 1.0}}))  # nothing to pick it by
     rc, _, err = run(capsys, "merge-gains", "--pick", "validation", str(a), str(d), "--out", str(tmp_path / "n.json"))

@@ -600,3 +600,50 @@ def test_a_start_file_without_the_controller_is_refused(tmp_path):
     f.write_text(json.dumps({"pid": {"kp": 100.0}}))
     with pytest.raises(SpecError, match="no bsc gains"):
         spec_and_cfg(tune_text("bsc", tune_extra=f'starts = ["{f}"]'))
+
+
+def test_method_none_scores_a_gains_file_as_the_spec_would_and_keeps_its_provenance(tmp_path, capsys):
+    """``ehss tune --method none --gains F`` tunes nothing: it scores F's gains on the spec's own
+    training and validation plants, exactly as a spec that sets those gains itself would be
+    scored, returns them bit for bit, and records where they came from (make robust-gains
+    lists the shipped gains scored this way first, so that a rerun replaces them only where it
+    validates better)."""
+    from ehss_jax.experiments.gains import paper
+
+    # a design unlike the spec's default one, with digits that exp(log(g)) does not return exactly
+    base = paper().bsc
+    given = {"k1": base.k1 * 1.37 + 0.123456789, "k2": base.k2 * 0.71 + 1e-7, "k3": base.k3 * 1.9 + 3.3e-9}
+    origin = {"procedure": "ehss tune somewhere --method gradient", "seed": 99, "date": "2026-01-02"}
+    f = tmp_path / "given.json"
+    f.write_text(json.dumps({"bsc": given, "_meta": {"controllers": {"bsc": origin}}}))
+    # candidate starts are ignored by method none: it scores the start it was given
+    extra = 'saturation_weight = 0.0\nstarts = ["nominal"]'
+    spec_file = tmp_path / "t.toml"
+    spec_file.write_text(tune_text("bsc", tune_extra=extra))
+    out = tmp_path / "none"
+    assert cli.main(["tune", str(spec_file), "--method", "none", "--gains", str(f), "--out", str(out), "--quiet"]) == 0
+    capsys.readouterr()
+    summary = json.loads((out / "summary.json").read_text())
+    data = json.loads((out / "gains.json").read_text())
+    assert data["bsc"] == {**data["bsc"], **given}  # bit for bit
+    assert summary["method"] == "none" and summary["evaluations"] == 1.0 and summary["start"] == "init"
+    assert summary["loss_after"] == summary["loss_before"] and summary["validation_after"] == summary["validation_before"]
+    assert summary["start_provenance"] == {"gains_file": str(f), **origin}
+    assert data["_meta"]["start_provenance"]["seed"] == 99
+    assert merge_gains_files([out / "gains.json"])["_meta"]["controllers"]["bsc"]["start_provenance"]["seed"] == 99
+    # the same design given by the spec's own gains table: the same validation loss, to the bit
+    table = "[gains.bsc]\n" + "\n".join(f"{k} = {v!r}" for k, v in given.items())
+    spec, cfg = spec_and_cfg(tune_text("bsc", tune_extra=extra + '\nmethod = "none"', head_extra=table))
+    own = run_tune(spec, cfg, tmp_path / "own", log=lambda s: None)
+    assert own["validation_after"] == summary["validation_after"]
+    # and not that of the spec's default design (so the comparison above can fail)
+    spec0, cfg0 = spec_and_cfg(tune_text("bsc", tune_extra=extra))
+    val = make_batch(spec0, spec0.seed + 1_000_003, cfg0.validation_n)
+    v0 = float(jax.jit(make_loss(spec0, cfg0, spec0.config()))(jnp.log(jnp.array([cfg0.init[n] for n in cfg0.gains])),
+                                                                val)[0])
+    assert abs(v0 - summary["validation_after"]) > 1e-3 * v0
+    # a gains file without the tuned controller is refused before anything runs
+    g = tmp_path / "pid_only.json"
+    g.write_text(json.dumps({"pid": {"kp": 500.0}}))
+    assert cli.main(["tune", str(spec_file), "--method", "none", "--gains", str(g), "--out", str(tmp_path / "x")]) == 2
+    assert "no bsc gains to start from" in capsys.readouterr().err and not (tmp_path / "x").exists()

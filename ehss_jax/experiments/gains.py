@@ -132,7 +132,24 @@ _shipped = default_gains  # paper()'s argument shadows the function's name
 PROVENANCE = ("procedure", "spec", "spec_hash", "seed", "method", "loss", "tuned", "budget_s", "max_evals",
               "evaluations", "closed_loops_spent", "train_runs", "validation_runs", "loss_before", "loss_after",
               "validation_before", "validation_after", "n_diverged_after", "substeps", "date", "ehss_jax", "jax",
-              "engine_revision")
+              "engine_revision", "start_provenance")
+
+
+def provenance_of(ref, ctrl: str) -> dict:
+    """How the ``ctrl`` gains of a gains file or shipped set were made, from its ``_meta``.
+
+    A merged file (``merge_gains_files``) keeps it per controller (``_meta.controllers.<ctrl>``);
+    one tuning run's file keeps it at the top (the ``PROVENANCE`` fields); a file without
+    ``_meta`` gives ``{}``.
+    """
+    data = _read_json(ref)
+    meta = data.get("_meta", {}) if isinstance(data, dict) else {}
+    if not isinstance(meta, dict):
+        return {}
+    per = meta.get("controllers")
+    if isinstance(per, dict) and isinstance(per.get(ctrl), dict):
+        return dict(per[ctrl])
+    return {k: meta[k] for k in PROVENANCE if k in meta}
 
 
 def merge_gains_files(paths, note: str = "", pick: str | None = None) -> dict:
@@ -145,6 +162,8 @@ def merge_gains_files(paths, note: str = "", pick: str | None = None) -> dict:
         pick: None: each controller may come from one file only. ``"validation"``: several
             files may give a controller (e.g. one per tuning method); the one whose
             ``_meta.validation_after`` is lowest is kept, and every candidate's is recorded.
+            On a tie the earlier file wins, so an incumbent listed first (its gains scored by
+            ``ehss tune --method none`` on the same spec) is replaced only by a better one.
 
     Raises:
         ParamError: a file that does not parse, two files that give a controller (without

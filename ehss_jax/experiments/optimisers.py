@@ -16,6 +16,10 @@ Methods (``METHODS``):
   simplex turned where the last run did not improve it).
 * ``cmaes``: CMA-ES (the ``cma`` package, bounded), restarted when it stops.
 * ``random``: log-uniform random search over the box.
+* ``none``: no tuning. The start is scored on the training batch, then validated like any
+  method's result. This gives a given design (a shipped gain set, a colleague's gains) the
+  same figures as a tuned one, on the same held-out plants. ``make robust-gains`` uses it so
+  that a rerun replaces the shipped gains only where it validates better.
 
 The ``gradient`` method. The sensitivity of a long horizon to the gains of a loop that
 oscillates, or nearly does, grows like exp(growth * t); its direction is then set by a
@@ -506,7 +510,14 @@ def random_search(p: Problem, rng, settings: dict):
         p.value(rng.uniform(p.lo, p.hi))
 
 
-RUNNERS = {"gradient": gradient, "adam": adam, "nelder-mead": nelder_mead, "cmaes": cmaes, "random": random_search}
+def evaluate_only(p: Problem, rng, settings: dict):
+    """The start, scored on the training batch; nothing is tuned (method ``none``)."""
+    p.value(p.phi0)
+    return "evaluated (no tuning)"
+
+
+RUNNERS = {"gradient": gradient, "adam": adam, "nelder-mead": nelder_mead, "cmaes": cmaes, "random": random_search,
+           "none": evaluate_only}
 
 
 def run(method: str, problem: Problem, seed: int, settings: dict) -> str:

@@ -136,7 +136,7 @@ LOSSES = ("mse", "rmse", "cvar")
 OPTIMIZERS = ("adam", "sgd")
 SCHEDULES = ("constant", "cosine", "exponential")
 MODES = ("forward", "reverse")
-METHODS = ("gradient", "adam", "nelder-mead", "cmaes", "random")  # optimisers.METHODS
+METHODS = ("gradient", "adam", "nelder-mead", "cmaes", "random", "none")  # optimisers.METHODS
 
 TUNE: dict[str, Key] = {
     "gains": Key(list, doc="the gains to tune"), "init": Key(dict), "bounds": Key(dict),

@@ -49,6 +49,10 @@ method and its budget. The procedure:
    compilation (``budget_s``) and/or training-batch evaluations (``max_evals``; a gradient
    counts :func:`nominal_grad_cost` of them). The result is the best training incumbent;
    the validation batch only measures it, every tenth of the budget and at the end.
+   Method ``none`` tunes nothing: it scores ``init`` alone (not the candidate starts), so
+   that a given design gets the figures of a tuned one on the same batches. Its start may
+   come from a gains file or shipped set (``load_tune``'s ``gains_files``, the CLI's
+   ``--gains``), whose provenance the summary keeps (``start_provenance``).
 
 References:
     optax documentation (chain, clip_by_global_norm, adam, schedules); scipy.optimize
@@ -119,6 +123,7 @@ class TuneConfig:
     validation_corners: bool = False  # the verdict covers the box's directed corners too
     starts: list = field(default_factory=list)  # [(label, {gain: value})]: candidate starts besides init
     plants: list = field(default_factory=list)  # [{parameter path: value}]: extra training plants (ehss worst's)
+    start_provenance: dict = field(default_factory=dict)  # how the start's gains were made, where a file gave them
 
 
 def tune_config(spec: Spec) -> TuneConfig:
@@ -180,7 +185,7 @@ def tune_config(spec: Spec) -> TuneConfig:
         cfg.plants += _found_plants(f"tune.plants[{i}]", ref, ctrl)
     for i, ref in enumerate(t.get("starts", [])):
         cfg.starts.append((str(ref), _start_from(f"tune.starts[{i}]", ref, ctrl, base, cfg)))
-    if cfg.method != "adam" and cfg.budget_s is None and cfg.max_evals is None:
+    if cfg.method not in ("adam", "none") and cfg.budget_s is None and cfg.max_evals is None:
         raise SpecError(f"tune.budget_s or tune.max_evals: method {cfg.method} needs a budget "
                         "(wall seconds after compilation, or training-batch evaluations)")
     n_steps = spec.n_steps
@@ -278,11 +283,31 @@ def tune_overrides(cfg: TuneConfig, **changes) -> TuneConfig:
     return dataclasses.replace(cfg, **given)
 
 
-def load_tune(path, overrides: dict | None = None) -> tuple[Spec, TuneConfig]:
+def load_tune(path, overrides: dict | None = None, gains_files=()) -> tuple[Spec, TuneConfig]:
+    """A tune spec and its validated ``[tune]`` table.
+
+    Args:
+        gains_files: gains files or shipped set names applied over the spec's own gains (as
+            for a sweep), so that the tuned controller starts from their gains. Its
+            ``[tune.init]`` still wins, and default bounds (a factor of 1000 either way) are
+            taken about the start. The last file that gives the controller's gains is its
+            start's provenance (``TuneConfig.start_provenance``).
+
+    Raises:
+        SpecError: a bad spec, or gains files none of which gives the tuned controller's gains.
+    """
+    from .gains import provenance_of, read_gains_file
     from .spec import load_spec
 
-    spec = load_spec(path, overrides)
-    return spec, tune_config(spec)
+    spec = load_spec(path, overrides, gains_files=gains_files)
+    cfg = tune_config(spec)
+    if gains_files:
+        given = [ref for ref in gains_files if cfg.controller in read_gains_file(ref)]
+        if not given:
+            raise SpecError(f"--gains {', '.join(map(str, gains_files))}: no {cfg.controller} gains to start from "
+                            f"(the spec tunes {cfg.controller})")
+        cfg.start_provenance = {"gains_file": str(given[-1]), **provenance_of(given[-1], cfg.controller)}
+    return spec, cfg
 
 
 # --- batches and the loss ----------------------------------------------------------
@@ -1015,7 +1040,8 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
         fg_alt=field(True) if True in fields else None,
         grad_cost=nominal_grad_cost(cfg), grad_cost_alt=nominal_grad_cost(cfg, False), runs=n_train,
         grad_cost_of=grad_cost_of if has_tail else None,
-        starts=[np.log([g[n] for n in cfg.gains]) for _, g in cfg.starts],
+        # method none scores the start it was given, not the best of the candidates
+        starts=[] if cfg.method == "none" else [np.log([g[n] for n in cfg.gains]) for _, g in cfg.starts],
         budget_s=budget_s, max_evals=max_evals, on_checkpoint=validate,
         checkpoint_every_s=budget_s / 10 if budget_s else None,
         checkpoint_every_evals=max_evals / 10 if max_evals else None)
@@ -1028,7 +1054,7 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
                                  if max_evals else "") if x))
     stopped = optimisers.run(cfg.method, problem, spec.seed, settings)
     wall = problem.elapsed
-    start_labels = ["init"] + [label for label, _ in cfg.starts]
+    start_labels = ["init"] + ([] if cfg.method == "none" else [label for label, _ in cfg.starts])
     started = {"start": start_labels[problem.start_index], "start_losses": dict(zip(start_labels, problem.start_losses))}
     if problem.best_phi is None or not np.isfinite(problem.best_f):
         problem.best_phi, problem.best_f = phi0, start_train["loss"]
@@ -1040,7 +1066,10 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
             problem.history[-1]["val_loss"] = validations[-1]["val_loss"]
     end_train = aux_of(best_phi, "train")
     end_val = validations[-1]["val_loss"]
-    tuned = {n: float(np.exp(best_phi[i])) for i, n in enumerate(cfg.gains)}
+    # the start itself where nothing beat it (method none, or a method that never improved):
+    # exp(log(g)) can differ from g in its last bit, and a scored design must come back as given
+    tuned = ({n: float(cfg.init[n]) for n in cfg.gains} if np.array_equal(best_phi, phi0) else
+             {n: float(np.exp(best_phi[i])) for i, n in enumerate(cfg.gains)})
     gains = spec.gains[cfg.controller]._replace(**tuned)
     history = [{"step": 0, "kind": "start", "wall_s": 0.0, "evaluations": 0.0, "closed_loops": 0.0,
                 "train_loss": start_train["loss"], "best_train_loss": start_train["loss"],
@@ -1083,6 +1112,7 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
         "n_diverged_after": end_train["n_diverged"], "substeps": spec.run_substeps, **started,
         **({"accuracy": {k: v for k, v in check.items() if k != "probes"}} if check else {}),
         **({"accuracy_after": after} if after else {}),
+        **({"start_provenance": cfg.start_provenance} if cfg.start_provenance else {}),
     }
     log(f"  {cfg.method} stopped ({stopped}) after {wall:.1f} s: training {summary['loss_after']:.4g}, "
         f"validation {end_val:.4g}")
@@ -1095,8 +1125,9 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
 
     write_gains_file(out_dir / "gains.json", Setup()._replace(**{cfg.controller: gains}), [cfg.controller],
                      {"procedure": f"ehss tune {spec.name} --method {cfg.method}"
-                      + (f" --budget-s {budget_s:g}" if budget_s else "")
-                      + (f" --max-evals {max_evals:g}" if max_evals else ""), **summary})
+                      + (f" --gains {cfg.start_provenance['gains_file']}" if cfg.start_provenance else "")
+                      + (f" --budget-s {budget_s:g}" if budget_s and cfg.method != "none" else "")
+                      + (f" --max-evals {max_evals:g}" if max_evals and cfg.method != "none" else ""), **summary})
     write_parquet(pd.DataFrame(history), out_dir / "history.parquet",
                   {"kind": "tune_history", "spec": spec.text, **summary})
     atomic_write_bytes(out_dir / "summary.json", (json.dumps(summary, indent=2) + "\n").encode())
