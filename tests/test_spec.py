@@ -129,6 +129,22 @@ def test_designs_shape_range_and_seed(design):
     assert stats.kstest(u[:, 0], "uniform").pvalue > 1e-3
 
 
+@pytest.mark.parametrize("n", [1, 2, 24, 100])
+def test_sobol_design_is_scipys_prefix_without_its_warning(n):
+    # scipy's own draw of n points (its warning for n not a power of two silenced here only)
+    import warnings
+
+    from scipy.stats import qmc
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref = qmc.Sobol(3, scramble=True, seed=5).random(n)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the design itself warns of nothing, on any thread
+        u = unit_design("sobol", n, 3, seed=5)
+    np.testing.assert_array_equal(u, ref)
+
+
 def test_lhs_is_stratified():
     n = 50
     u = unit_design("lhs", n, 4, seed=1)

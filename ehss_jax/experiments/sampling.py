@@ -11,7 +11,6 @@ Everything here runs once on the host, independent of how the sweep is later chu
 from __future__ import annotations
 
 import math
-import warnings
 from typing import NamedTuple
 
 import numpy as np
@@ -65,6 +64,23 @@ class Distribution(NamedTuple):
         return -math.inf, math.inf
 
 
+def sobol_prefix(d: int, n: int, seed: int) -> np.ndarray:
+    """The first n points of a seeded, scrambled Sobol' sequence in d dimensions.
+
+    The same points as ``qmc.Sobol(d, scramble=True, seed=seed).random(n)``. Balance is best
+    for powers of two, but any n is a valid prefix, and scipy's warning about it says nothing
+    to a user. It is avoided, not suppressed: ``warnings.catch_warnings`` is not thread-safe,
+    and a sweep draws plants on its compile-ahead thread too, so a suppression on one thread
+    can let the warning through on the other (the likely way it reached the test suite's
+    output). scipy warns only on a first draw of a size that is not a power of two, so the
+    first point is drawn alone.
+    """
+    eng = qmc.Sobol(d, scramble=True, seed=seed)
+    if n <= 1:
+        return eng.random(n)
+    return np.concatenate([eng.random(1), eng.random(n - 1)])
+
+
 def unit_design(design: str, n: int, d: int, seed: int) -> np.ndarray:
     """n points in [0, 1)^d from a seeded design (d = 0 gives an (n, 0) array)."""
     if d == 0:
@@ -74,10 +90,7 @@ def unit_design(design: str, n: int, d: int, seed: int) -> np.ndarray:
     if design == "lhs":
         return qmc.LatinHypercube(d, seed=seed).random(n)
     if design == "sobol":
-        with warnings.catch_warnings():
-            # balance is best for powers of two, but any n is a valid Sobol' prefix
-            warnings.simplefilter("ignore", UserWarning)
-            return qmc.Sobol(d, scramble=True, seed=seed).random(n)
+        return sobol_prefix(d, n, seed)
     if design == "saltelli":
         if n % (d + 2):
             raise ValueError(f"a Saltelli design has a multiple of d + 2 = {d + 2} points, got {n}")
@@ -96,9 +109,7 @@ def saltelli(n_base: int, d: int, seed: int) -> np.ndarray:
         A. Saltelli et al., "Variance based sensitivity analysis of model output. Design and
         estimator for the total sensitivity index", Comput. Phys. Commun. 181, 2010.
     """
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
-        base = qmc.Sobol(2 * d, scramble=True, seed=seed).random(n_base)
+    base = sobol_prefix(2 * d, n_base, seed)
     A, B = base[:, :d], base[:, d:]
     blocks = [A, B]
     for i in range(d):
