@@ -487,3 +487,47 @@ def test_the_count_estimate_measures_where_it_can_and_counts_the_probes_that_do_
     devs = {**devs, 48: np.array([300.0 / 48, 5.0])}
     assert _needed_from(devs, 1.0, 128)[2]["counts"] == [8, 24]
     assert _needed_from(devs, 1.0, 256)[2]["counts"] == [24, 48]
+
+
+def test_the_deep_programs_are_compiled_ahead_once_each_for_the_rows_the_check_runs(monkeypatch):
+    """The float64 deep-reference programs are compiled on a helper thread (``_DeepAhead``) for
+    exactly the block shape the check then runs: one program per controller and one per probe
+    program, whoever compiles it (a helper compiling another shape would count more). The
+    check's record does not depend on the helper."""
+    import sys
+    import threading
+
+    from ehss_jax import _retarget
+    from ehss_jax._platform import usable_cores
+    from ehss_jax.simulate import compile_ahead
+
+    # the default sweep's box, short: both controllers leave probes to the deep references
+    text = (open("sweeps/monte_carlo.toml").read()
+            .replace("duration = 5.0", "duration = 0.3").replace("settle = 1.0", "settle = 0.2")
+            .replace('controllers = ["pid", "bsc", "wfc"]', 'controllers = ["pid", "bsc"]')
+            .replace("n = 10240", "n = 16").replace("chunk_size = 10240", "chunk_size = 16")
+            .replace("block = 2560", "block = 16")
+            .replace('scenarios = ["s30_025", "s30_050", "s50_025", "s50_050", "s30_050_load"]', 'scenarios = ["s50_050"]'))
+    spec = parse_spec(text)
+    threads = []
+
+    def spy(*a, **k):
+        threads.append((threading.current_thread().name, a[1].precision))
+        return compile_ahead(*a, **k)
+
+    monkeypatch.setattr(sys.modules["ehss_jax.simulate"], "compile_ahead", spy)  # the package's simulate is a function
+    before = dict(_retarget.STATS)
+    rec = accuracy.choose_substeps(spec)
+    assert all(rec["n_resolved"][c] + rec["n_ill_conditioned"][c] > 0 for c in spec.controllers)
+    made = {k: _retarget.STATS[k] - before[k] for k in before}
+    assert made["compiled"] + made["from_cache"] == 4  # two probe programs, two deep ones
+    assert made["loaded"] == 4 * (len(jax.local_devices()) - 1) and made["load_failed"] == 0
+    if usable_cores() >= 2:
+        assert ("ehss-deep-ahead", "float64") in threads
+    else:
+        assert threads == []
+    # the same record without the helper (its compiles already cached: nothing but the runs)
+    monkeypatch.setattr("ehss_jax._platform.usable_cores", lambda: 1)
+    rec2 = accuracy.choose_substeps(spec)
+    rec.pop("seconds"), rec2.pop("seconds")
+    assert rec2 == rec

@@ -339,6 +339,62 @@ def compile_probes_ahead(spec, controllers, worst: dict | None = None, devices=N
         compile_ahead(*_probe_inputs(spec, ctrl, probes[ctrl][0], 1, devices), devices)
 
 
+class _DeepAhead:
+    """Compiles each controller's float64 deep-reference program (:func:`_deep_check`) on a
+    helper thread, as soon as its rows are known, while the check runs the next controller's
+    candidates.
+
+    The rows (the probes its candidates left out, and held-out rows) fix the program's block
+    shape, so it cannot be compiled before that controller's candidates have run. The deep
+    programs were the slowest part of a cold check (35 s of 67 s on sweeps/monte_carlo.toml,
+    mostly their three compiles, each on about one core: benchmarks/RESULTS.md, session 35).
+    A program the main thread needs before the helper has started it is compiled there;
+    :mod:`ehss_jax._retarget` serves one compile to both. Float64 is switched on in the
+    helper thread only (``jax.enable_x64`` is thread-local). :meth:`close` lets a compile in
+    progress finish and drops the ones not started. Nothing where the process may use a
+    single core.
+    """
+
+    def __init__(self):
+        import queue
+        import threading
+
+        from .._platform import usable_cores
+
+        self._jobs: queue.Queue = queue.Queue()
+        self._stop = threading.Event()
+        self._thread = None
+        if usable_cores() >= 2:
+            self._thread = threading.Thread(target=self._work, name="ehss-deep-ahead", daemon=True)
+            self._thread.start()
+
+    def submit(self, spec, ctrl, cols, n, devices) -> None:
+        if self._thread is not None:
+            self._jobs.put((spec, ctrl, cols, n, devices))
+
+    def _work(self):
+        from ..simulate import compile_ahead
+
+        while True:
+            job = self._jobs.get()
+            if job is None or self._stop.is_set():
+                return
+            spec, ctrl, cols, n, devices = job
+            try:
+                spec64 = dataclasses.replace(spec, precision="float64")
+                with jax.enable_x64(True):
+                    compile_ahead(*_probe_inputs(spec64, ctrl, cols, _deep_count(n), devices, exact=True), devices)
+            except Exception:  # only a head start: the main thread compiles whatever is missing
+                pass
+
+    def close(self) -> None:
+        if self._thread is not None:
+            self._stop.set()
+            self._jobs.put(None)
+            self._thread.join()
+            self._thread = None
+
+
 def _max_dev_um(a, b):
     d = np.abs(a - b)
     d = np.where(np.isfinite(d), d, np.inf)
@@ -455,112 +511,125 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
     # an ill-conditioned or unstable probe stays out once found so (see the module docstring)
     excluded = {c: np.zeros(len(probes[c][1]), bool) for c in spec.controllers}
     report, chosen, certified, worst_dev, verdict, needed, basis = {}, {}, {}, {}, {}, {}, {}
-    for ctrl in spec.controllers:
-        certified[ctrl] = False
-        for n in per[ctrl]:
-            y_n, div_n = y_at(ctrl, n)
-            y_ref, div_ref = y_at(ctrl, REF_FACTOR * n)
-            y_pert, _ = y_at(ctrl, REF_FACTOR * n + 1)
-            spread = _max_dev_um(y_ref, y_pert)
-            dev = _max_dev_um(y_n, y_ref)
-            prev = report.get(ctrl)
-            unstable = div_ref | (prev["unstable"] if prev else False)
-            ill = ~unstable & ((spread > REF_MARGIN * tol) | (prev["ill"] if prev else False))
-            use = ~unstable & ~ill
-            excluded[ctrl] = ~use
-            worst_dev[ctrl] = float(dev[use].max()) if use.any() else 0.0
-            # left out at a smaller count, yet with references that agree at this one: the sticky
-            # exclusion (module docstring) keeps them out, and they are reported, not judged
-            later = ill & ~(spread > REF_MARGIN * tol) & ~div_ref & (dev > tol)
-            report[ctrl] = {"dev_um": dev, "spread_um": spread, "unstable": unstable, "ill": ill, "later": later}
-            chosen[ctrl] = n
-            if log:
-                log(f"accuracy check: {ctrl} at {n} substeps, largest deviation from {REF_FACTOR * n}: "
-                    f"{worst_dev[ctrl]:.3g} um (tolerance {tol:g} um)")
-            if not (use.any() and worst_dev[ctrl] > tol):
-                # the probes pass: the held-out design rows test the count (and, with
-                # holdout_share, must pass too, or the next count is tried)
-                verdict[ctrl] = held_out_at(ctrl, n)
-                v = verdict[ctrl]
-                if log and report[ctrl]["later"].any():
-                    lt = report[ctrl]["later"]
-                    log(f"accuracy check: {ctrl} at {n} substeps: {int(lt.sum())} probes left out as ill-conditioned "
-                        f"at a smaller count have agreeing references at this one and lie beyond {tol:g} um "
-                        f"(largest {float(dev[lt].max()):.3g} um); they stay out")
-                log_held(ctrl, n, v)
-                if share_max is None or v is None or v["share_beyond_upper"] is None or \
-                        v["share_beyond_upper"] <= share_max:
-                    certified[ctrl] = True
-                    break
-        # the probes left out as ill-conditioned, judged again against float64 references deep
-        # enough to tell a chaotic loop from one that converges too slowly for its 8n reference
-        left = np.flatnonzero(report[ctrl]["ill"])
-        y_c, _, rmse_c = run_at(ctrl, chosen[ctrl])
-        cols_d = {k: np.asarray(v)[left] for k, v in probes[ctrl][0].items()}
-        y_d, rmse_d = y_c[left], rmse_c[left]
-        st = pending.pop(ctrl, None)
-        if st is not None and st["n"] != chosen[ctrl]:
-            st = None  # cannot happen without holdout_share; never judge rows at another count
-        if st is not None and st["left"].size:  # the held-out rows' with the probes': one deep run
-            keys = [k for k in cols_d if k in st["cols"]]
-            cols_d = {k: np.concatenate([cols_d[k], np.asarray(st["cols"][k])]) for k in keys}
-            y_d, rmse_d = np.concatenate([y_d, st["y"]]), np.concatenate([rmse_d, st["rmse"]])
-        both = _deep_check(spec, ctrl, cols_d, y_d, rmse_d, chosen[ctrl], tol, devices) if len(y_d) else None
-        deep = _rows_of(both, slice(0, left.size)) if both is not None and left.size else None
-        if st is not None:
-            verdict[ctrl] = _held_out_record(st, _rows_of(both, slice(left.size, None)) if st["left"].size else None)
-            log_held(ctrl, chosen[ctrl], verdict[ctrl])
-        r = report[ctrl]
-        r["deep_dev_um"] = np.full(len(r["dev_um"]), np.nan)
-        r["deep_spread_um"] = np.full(len(r["dev_um"]), np.nan)
-        r["deep_rmse_diff_um"] = np.full(len(r["dev_um"]), np.nan)
-        r["resolved"] = np.zeros(len(r["dev_um"]), bool)
-        if deep is not None:
-            r["deep_dev_um"][left], r["deep_spread_um"][left] = deep["dev_um"], deep["spread_um"]
-            r["deep_rmse_diff_um"][left] = deep["rmse_diff_um"]
-            r["resolved"][left] = deep["resolved"]
-            r["ill"] = r["ill"] & ~r["resolved"]
-            r["later"] = r["later"] & ~r["resolved"]
-            excluded[ctrl] = r["ill"] | r["unstable"]
-        r["resolved_beyond"] = r["resolved"] & (r["deep_dev_um"] > tol)
-        r["order"] = np.full(len(r["dev_um"]), np.nan)
-        r["needed"] = np.full(len(r["dev_um"]), np.nan)
-        needed[ctrl], basis[ctrl] = None, None
-        if r["resolved_beyond"].any():
+    deep_in = {}  # controller -> (left-out probes, their rows, positions, RMSEs, held-out runs)
+    ahead = _DeepAhead()
+    try:
+        for ctrl in spec.controllers:
             certified[ctrl] = False
-            # what a certificate would cost: each such probe's deviation from its deep reference at
-            # the larger counts the check has run anyway (its candidates' 8n references, and 2n),
-            # the smallest that meets the tolerance, or else the order between the two largest
-            # extrapolated to it (see _needed_from)
-            idx = np.flatnonzero(r["resolved_beyond"])
-            at = {int(i): j for j, i in enumerate(left)}
-            n = chosen[ctrl]
-            run_at(ctrl, 2 * n)
-            tried = [m for m in per[ctrl] if m <= n]
-            counts = sorted({k for m in tried for k in (m, REF_FACTOR * m)} | {2 * n})
-            y_deep = deep["y"][[at[int(i)] for i in idx]]
-            devs = {k: (r["deep_dev_um"][idx] if k == n else _max_dev_um(run_at(ctrl, k)[0][idx], y_deep))
-                    for k in counts if k >= n}
-            order, est_i, basis[ctrl] = _needed_from(devs, tol, _deep_count(n))
-            r["order"][idx], r["needed"][idx] = order, est_i
-            # over the probes that converge; the basis counts those that do not
-            fin = est_i[np.isfinite(est_i)]
-            est = float(basis[ctrl].get("measured", fin.max() if fin.size else math.inf))
-            needed[ctrl] = int(math.ceil(est)) if math.isfinite(est) else None
-        if log and deep is not None:
-            rb = r["resolved_beyond"]
-            log(f"accuracy check: {ctrl}: of {left.size} probes left out, {int(r['resolved'].sum())} converge "
-                f"(float64 references at {deep['substeps']} and {deep['substeps'] + 1} substeps agree within "
-                f"{REF_MARGIN * tol:g} um)" + (f"; {int(rb.sum())} of them lie beyond {tol:g} um at "
-                                               f"{chosen[ctrl]} substeps (largest {float(r['deep_dev_um'][rb].max()):.3g} um)"
-                                               if rb.any() else "")
-                + (f", their RMSEs within {float(r['deep_rmse_diff_um'][rb].max()):.3g} um of the deep reference's"
-                   if rb.any() else "")
-                + ("; " + needed_text(tol, needed[ctrl], basis[ctrl]) if rb.any() else "")
-                + f"; {int(r['ill'].sum())} stay ill-conditioned")
-        for c in list(cache):  # this controller's runs are no longer needed
-            if c[0] == ctrl:
-                del cache[c]
+            for n in per[ctrl]:
+                y_n, div_n = y_at(ctrl, n)
+                y_ref, div_ref = y_at(ctrl, REF_FACTOR * n)
+                y_pert, _ = y_at(ctrl, REF_FACTOR * n + 1)
+                spread = _max_dev_um(y_ref, y_pert)
+                dev = _max_dev_um(y_n, y_ref)
+                prev = report.get(ctrl)
+                unstable = div_ref | (prev["unstable"] if prev else False)
+                ill = ~unstable & ((spread > REF_MARGIN * tol) | (prev["ill"] if prev else False))
+                use = ~unstable & ~ill
+                excluded[ctrl] = ~use
+                worst_dev[ctrl] = float(dev[use].max()) if use.any() else 0.0
+                # left out at a smaller count, yet with references that agree at this one: the sticky
+                # exclusion (module docstring) keeps them out, and they are reported, not judged
+                later = ill & ~(spread > REF_MARGIN * tol) & ~div_ref & (dev > tol)
+                report[ctrl] = {"dev_um": dev, "spread_um": spread, "unstable": unstable, "ill": ill, "later": later}
+                chosen[ctrl] = n
+                if log:
+                    log(f"accuracy check: {ctrl} at {n} substeps, largest deviation from {REF_FACTOR * n}: "
+                        f"{worst_dev[ctrl]:.3g} um (tolerance {tol:g} um)")
+                if not (use.any() and worst_dev[ctrl] > tol):
+                    # the probes pass: the held-out design rows test the count (and, with
+                    # holdout_share, must pass too, or the next count is tried)
+                    verdict[ctrl] = held_out_at(ctrl, n)
+                    v = verdict[ctrl]
+                    if log and report[ctrl]["later"].any():
+                        lt = report[ctrl]["later"]
+                        log(f"accuracy check: {ctrl} at {n} substeps: {int(lt.sum())} probes left out as ill-conditioned "
+                            f"at a smaller count have agreeing references at this one and lie beyond {tol:g} um "
+                            f"(largest {float(dev[lt].max()):.3g} um); they stay out")
+                    log_held(ctrl, n, v)
+                    if share_max is None or v is None or v["share_beyond_upper"] is None or \
+                            v["share_beyond_upper"] <= share_max:
+                        certified[ctrl] = True
+                        break
+            # the probes left out as ill-conditioned, judged again against float64 references deep
+            # enough to tell a chaotic loop from one that converges too slowly for its 8n reference
+            left = np.flatnonzero(report[ctrl]["ill"])
+            y_c, _, rmse_c = run_at(ctrl, chosen[ctrl])
+            cols_d = {k: np.asarray(v)[left] for k, v in probes[ctrl][0].items()}
+            y_d, rmse_d = y_c[left], rmse_c[left]
+            st = pending.pop(ctrl, None)
+            if st is not None and st["n"] != chosen[ctrl]:
+                st = None  # cannot happen without holdout_share; never judge rows at another count
+            if st is not None and st["left"].size:  # the held-out rows' with the probes': one deep run
+                keys = [k for k in cols_d if k in st["cols"]]
+                cols_d = {k: np.concatenate([cols_d[k], np.asarray(st["cols"][k])]) for k in keys}
+                y_d, rmse_d = np.concatenate([y_d, st["y"]]), np.concatenate([rmse_d, st["rmse"]])
+            deep_in[ctrl] = (left, cols_d, y_d, rmse_d, st)
+            if len(y_d):
+                ahead.submit(spec, ctrl, cols_d, chosen[ctrl], devices)
+
+        # the deep checks, once every controller's candidates have run: each controller's float64
+        # program compiled on a helper thread meanwhile (_DeepAhead)
+        for ctrl in spec.controllers:
+            left, cols_d, y_d, rmse_d, st = deep_in[ctrl]
+            both = _deep_check(spec, ctrl, cols_d, y_d, rmse_d, chosen[ctrl], tol, devices) if len(y_d) else None
+            deep = _rows_of(both, slice(0, left.size)) if both is not None and left.size else None
+            if st is not None:
+                verdict[ctrl] = _held_out_record(st, _rows_of(both, slice(left.size, None)) if st["left"].size else None)
+                log_held(ctrl, chosen[ctrl], verdict[ctrl])
+            r = report[ctrl]
+            r["deep_dev_um"] = np.full(len(r["dev_um"]), np.nan)
+            r["deep_spread_um"] = np.full(len(r["dev_um"]), np.nan)
+            r["deep_rmse_diff_um"] = np.full(len(r["dev_um"]), np.nan)
+            r["resolved"] = np.zeros(len(r["dev_um"]), bool)
+            if deep is not None:
+                r["deep_dev_um"][left], r["deep_spread_um"][left] = deep["dev_um"], deep["spread_um"]
+                r["deep_rmse_diff_um"][left] = deep["rmse_diff_um"]
+                r["resolved"][left] = deep["resolved"]
+                r["ill"] = r["ill"] & ~r["resolved"]
+                r["later"] = r["later"] & ~r["resolved"]
+                excluded[ctrl] = r["ill"] | r["unstable"]
+            r["resolved_beyond"] = r["resolved"] & (r["deep_dev_um"] > tol)
+            r["order"] = np.full(len(r["dev_um"]), np.nan)
+            r["needed"] = np.full(len(r["dev_um"]), np.nan)
+            needed[ctrl], basis[ctrl] = None, None
+            if r["resolved_beyond"].any():
+                certified[ctrl] = False
+                # what a certificate would cost: each such probe's deviation from its deep reference at
+                # the larger counts the check has run anyway (its candidates' 8n references, and 2n),
+                # the smallest that meets the tolerance, or else the order between the two largest
+                # extrapolated to it (see _needed_from)
+                idx = np.flatnonzero(r["resolved_beyond"])
+                at = {int(i): j for j, i in enumerate(left)}
+                n = chosen[ctrl]
+                run_at(ctrl, 2 * n)
+                tried = [m for m in per[ctrl] if m <= n]
+                counts = sorted({k for m in tried for k in (m, REF_FACTOR * m)} | {2 * n})
+                y_deep = deep["y"][[at[int(i)] for i in idx]]
+                devs = {k: (r["deep_dev_um"][idx] if k == n else _max_dev_um(run_at(ctrl, k)[0][idx], y_deep))
+                        for k in counts if k >= n}
+                order, est_i, basis[ctrl] = _needed_from(devs, tol, _deep_count(n))
+                r["order"][idx], r["needed"][idx] = order, est_i
+                # over the probes that converge; the basis counts those that do not
+                fin = est_i[np.isfinite(est_i)]
+                est = float(basis[ctrl].get("measured", fin.max() if fin.size else math.inf))
+                needed[ctrl] = int(math.ceil(est)) if math.isfinite(est) else None
+            if log and deep is not None:
+                rb = r["resolved_beyond"]
+                log(f"accuracy check: {ctrl}: of {left.size} probes left out, {int(r['resolved'].sum())} converge "
+                    f"(float64 references at {deep['substeps']} and {deep['substeps'] + 1} substeps agree within "
+                    f"{REF_MARGIN * tol:g} um)" + (f"; {int(rb.sum())} of them lie beyond {tol:g} um at "
+                                                   f"{chosen[ctrl]} substeps (largest {float(r['deep_dev_um'][rb].max()):.3g} um)"
+                                                   if rb.any() else "")
+                    + (f", their RMSEs within {float(r['deep_rmse_diff_um'][rb].max()):.3g} um of the deep reference's"
+                       if rb.any() else "")
+                    + ("; " + needed_text(tol, needed[ctrl], basis[ctrl]) if rb.any() else "")
+                    + f"; {int(r['ill'].sum())} stay ill-conditioned")
+            for c in list(cache):  # this controller's runs are no longer needed
+                if c[0] == ctrl:
+                    del cache[c]
+    finally:
+        ahead.close()
     probes_out = []
     for ctrl in spec.controllers:
         cols, labels = probes[ctrl]
