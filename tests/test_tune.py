@@ -632,8 +632,11 @@ def test_method_none_scores_a_gains_file_as_the_spec_would_and_keeps_its_provena
     assert data["_meta"]["start_provenance"]["seed"] == 99
     assert merge_gains_files([out / "gains.json"])["_meta"]["controllers"]["bsc"]["start_provenance"]["seed"] == 99
     # the same design given by the spec's own gains table: the same validation loss, to the bit
+    # (and method none needs no budget: it spends one evaluation)
     table = "[gains.bsc]\n" + "\n".join(f"{k} = {v!r}" for k, v in given.items())
-    spec, cfg = spec_and_cfg(tune_text("bsc", tune_extra=extra + '\nmethod = "none"', head_extra=table))
+    spec, cfg = spec_and_cfg(tune_text("bsc", tune_extra=extra + '\nmethod = "none"', head_extra=table)
+                             .replace("max_evals = 12\n", ""))
+    assert cfg.max_evals is None and cfg.budget_s is None
     own = run_tune(spec, cfg, tmp_path / "own", log=lambda s: None)
     assert own["validation_after"] == summary["validation_after"]
     # and not that of the spec's default design (so the comparison above can fail)

@@ -1035,6 +1035,8 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
     budget_s, max_evals = cfg.budget_s, cfg.max_evals
     if cfg.method == "adam" and budget_s is None and max_evals is None:
         max_evals = cfg.steps * nominal_grad_cost(cfg) + 1
+    if cfg.method == "none":  # one evaluation of the start, whatever budget the spec gives the others
+        budget_s, max_evals = None, 1.0
     problem = optimisers.Problem(
         f=f_train, fg=field(False) if gradient_based else None, lo=lo, hi=hi, phi0=phi0, f_many=f_many,
         fg_alt=field(True) if True in fields else None,
