@@ -373,17 +373,12 @@ class _DeepAhead:
             self._jobs.put((spec, ctrl, cols, n, devices))
 
     def _work(self):
-        from ..simulate import compile_ahead
-
         while True:
             job = self._jobs.get()
             if job is None or self._stop.is_set():
                 return
-            spec, ctrl, cols, n, devices = job
             try:
-                spec64 = dataclasses.replace(spec, precision="float64")
-                with jax.enable_x64(True):
-                    compile_ahead(*_probe_inputs(spec64, ctrl, cols, _deep_count(n), devices, exact=True), devices)
+                _compile_deep(*job)
             except Exception:  # only a head start: the main thread compiles whatever is missing
                 pass
 
@@ -726,6 +721,19 @@ def _deep_count(n: int) -> int:
     return max(DEEP_SUBSTEPS, 2 * REF_FACTOR * int(n))
 
 
+def _float64(spec):
+    return dataclasses.replace(spec, precision="float64")
+
+
+def _compile_deep(spec, ctrl, cols, n, devices) -> None:
+    """Compile the program :func:`_deep_check` runs for these rows at the chosen count n (its
+    D and D + 1 share it: the count is a runtime value), now (:class:`_DeepAhead`'s job)."""
+    from ..simulate import compile_ahead
+
+    with jax.enable_x64(True):
+        compile_ahead(*_probe_inputs(_float64(spec), ctrl, cols, _deep_count(n), devices, exact=True), devices)
+
+
 def _deep_check(spec, ctrl, cols, y_n, rmse_n, n, tol, devices) -> dict:
     """Probes left out as ill-conditioned, judged against float64 references at D and D + 1 substeps.
 
@@ -739,7 +747,7 @@ def _deep_check(spec, ctrl, cols, y_n, rmse_n, n, tol, devices) -> dict:
     deviation includes its own rounding, as its rows do.
     """
     d = _deep_count(n)
-    spec64 = dataclasses.replace(spec, precision="float64")
+    spec64 = _float64(spec)
     with jax.enable_x64(True):
         y_d, div_d, rmse_d = _run_full(spec64, ctrl, cols, d, devices, exact=True)
         y_p, _, _ = _run_full(spec64, ctrl, cols, d + 1, devices, exact=True)

@@ -1035,15 +1035,17 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
     budget_s, max_evals = cfg.budget_s, cfg.max_evals
     if cfg.method == "adam" and budget_s is None and max_evals is None:
         max_evals = cfg.steps * nominal_grad_cost(cfg) + 1
-    if cfg.method == "none":  # one evaluation of the start, whatever budget the spec gives the others
-        budget_s, max_evals = None, 1.0
+    starts = cfg.starts
+    if cfg.method == "none":
+        # one evaluation of the start it was given (not the best of the candidates), whatever
+        # budget the spec gives the other methods
+        budget_s, max_evals, starts = None, 1.0, []
     problem = optimisers.Problem(
         f=f_train, fg=field(False) if gradient_based else None, lo=lo, hi=hi, phi0=phi0, f_many=f_many,
         fg_alt=field(True) if True in fields else None,
         grad_cost=nominal_grad_cost(cfg), grad_cost_alt=nominal_grad_cost(cfg, False), runs=n_train,
         grad_cost_of=grad_cost_of if has_tail else None,
-        # method none scores the start it was given, not the best of the candidates
-        starts=[] if cfg.method == "none" else [np.log([g[n] for n in cfg.gains]) for _, g in cfg.starts],
+        starts=[np.log([g[n] for n in cfg.gains]) for _, g in starts],
         budget_s=budget_s, max_evals=max_evals, on_checkpoint=validate,
         checkpoint_every_s=budget_s / 10 if budget_s else None,
         checkpoint_every_evals=max_evals / 10 if max_evals else None)
@@ -1056,7 +1058,7 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
                                  if max_evals else "") if x))
     stopped = optimisers.run(cfg.method, problem, spec.seed, settings)
     wall = problem.elapsed
-    start_labels = ["init"] + ([] if cfg.method == "none" else [label for label, _ in cfg.starts])
+    start_labels = ["init"] + [label for label, _ in starts]
     started = {"start": start_labels[problem.start_index], "start_losses": dict(zip(start_labels, problem.start_losses))}
     if problem.best_phi is None or not np.isfinite(problem.best_f):
         problem.best_phi, problem.best_f = phi0, start_train["loss"]
@@ -1128,7 +1130,7 @@ def run_tune(spec: Spec, cfg: TuneConfig, out_dir: Path | None = None, log=print
     write_gains_file(out_dir / "gains.json", Setup()._replace(**{cfg.controller: gains}), [cfg.controller],
                      {"procedure": f"ehss tune {spec.name} --method {cfg.method}"
                       + (f" --gains {cfg.start_provenance['gains_file']}" if cfg.start_provenance else "")
-                      + (f" --budget-s {budget_s:g}" if budget_s and cfg.method != "none" else "")
+                      + (f" --budget-s {budget_s:g}" if budget_s else "")
                       + (f" --max-evals {max_evals:g}" if max_evals and cfg.method != "none" else ""), **summary})
     write_parquet(pd.DataFrame(history), out_dir / "history.parquet",
                   {"kind": "tune_history", "spec": spec.text, **summary})
