@@ -19,7 +19,7 @@ import pytest
 PKG = Path(__file__).resolve().parents[1] / "ehss_jax"
 LAYERS = {"model": 0, "simulate": 1, "stability": 1, "experiments": 2, "report": 3, "cli": 4}
 # shared leaves every layer may read
-LEAVES = {"_version", "_platform", "_retarget", "data"}
+LEAVES = {"_version", "_platform", "_retarget", "_ahead", "data"}
 
 
 def _layer(parts: list[str]) -> int | None:

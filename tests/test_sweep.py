@@ -165,6 +165,35 @@ def test_same_values_whatever_the_chunk_size(tmp_path, reference):
     assert_same_rows(load(tmp_path / "c10"), ref)
 
 
+def test_block_programs_are_compiled_ahead_on_a_helper_thread(tmp_path, monkeypatch, reference):
+    """With two cores or more, each controller's block program is handed to the helper thread
+    (``ehss_jax._ahead.Ahead``) before the sweep needs it; with one, nothing runs beside the
+    sweep. Either way the rows are the same."""
+    import sys
+    import threading
+
+    from ehss_jax.simulate import compile_ahead
+
+    _, ref = reference
+    calls = []
+
+    def spy(*a, **k):
+        calls.append((threading.current_thread().name, a[0]))
+        return compile_ahead(*a, **k)
+
+    monkeypatch.setattr(sys.modules["ehss_jax.simulate"], "compile_ahead", spy)
+    for cores, out in ((2, "two"), (1, "one")):
+        calls.clear()
+        monkeypatch.setattr("ehss_jax._platform.usable_cores", lambda cores=cores: cores)
+        run_sweep(parse_spec(SPEC.format(chunk=8)), tmp_path / out, quiet=True)
+        assert_same_rows(load(tmp_path / out), ref)
+        if cores == 2:
+            assert sorted(calls) == [("ehss-compile-ahead", "bsc"), ("ehss-compile-ahead", "pid")]
+        else:
+            assert calls == []
+        assert not any(t.name == "ehss-compile-ahead" for t in threading.enumerate())  # none outlives it
+
+
 def test_resume_skips_finished_chunks(tmp_path, reference):
     _, ref = reference
     spec = parse_spec(SPEC.format(chunk=8))

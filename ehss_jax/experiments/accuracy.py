@@ -103,6 +103,7 @@ import time
 import jax
 import numpy as np
 
+from .._ahead import Ahead
 from ..simulate import TRAJ_FIELDS, run_blocks
 from .schema import RATIO_FIELD
 from .spec import needed_text
@@ -339,57 +340,6 @@ def compile_probes_ahead(spec, controllers, worst: dict | None = None, devices=N
         compile_ahead(*_probe_inputs(spec, ctrl, probes[ctrl][0], 1, devices), devices)
 
 
-class _DeepAhead:
-    """Compiles each controller's float64 deep-reference program (:func:`_deep_check`) on a
-    helper thread, as soon as its rows are known, while the check runs the next controller's
-    candidates.
-
-    The rows (the probes its candidates left out, and held-out rows) fix the program's block
-    shape, so it cannot be compiled before that controller's candidates have run. The deep
-    programs were the slowest part of a cold check (35 s of 67 s on sweeps/monte_carlo.toml,
-    mostly their three compiles, each on about one core: benchmarks/RESULTS.md, session 35).
-    A program the main thread needs before the helper has started it is compiled there;
-    :mod:`ehss_jax._retarget` serves one compile to both. Float64 is switched on in the
-    helper thread only (``jax.enable_x64`` is thread-local). :meth:`close` lets a compile in
-    progress finish and drops the ones not started. Nothing where the process may use a
-    single core.
-    """
-
-    def __init__(self):
-        import queue
-        import threading
-
-        from .._platform import usable_cores
-
-        self._jobs: queue.Queue = queue.Queue()
-        self._stop = threading.Event()
-        self._thread = None
-        if usable_cores() >= 2:
-            self._thread = threading.Thread(target=self._work, name="ehss-deep-ahead", daemon=True)
-            self._thread.start()
-
-    def submit(self, spec, ctrl, cols, n, devices) -> None:
-        if self._thread is not None:
-            self._jobs.put((spec, ctrl, cols, n, devices))
-
-    def _work(self):
-        while True:
-            job = self._jobs.get()
-            if job is None or self._stop.is_set():
-                return
-            try:
-                _compile_deep(*job)
-            except Exception:  # only a head start: the main thread compiles whatever is missing
-                pass
-
-    def close(self) -> None:
-        if self._thread is not None:
-            self._stop.set()
-            self._jobs.put(None)
-            self._thread.join()
-            self._thread = None
-
-
 def _max_dev_um(a, b):
     d = np.abs(a - b)
     d = np.where(np.isfinite(d), d, np.inf)
@@ -507,7 +457,13 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
     excluded = {c: np.zeros(len(probes[c][1]), bool) for c in spec.controllers}
     report, chosen, certified, worst_dev, verdict, needed, basis = {}, {}, {}, {}, {}, {}, {}
     deep_in = {}  # controller -> (left-out probes, their rows, positions, RMSEs, held-out runs)
-    ahead = _DeepAhead()
+    # Each controller's float64 deep-reference program compiles on a helper thread as soon as
+    # its rows are known, while the check runs the next controller's candidates: the rows (the
+    # probes its candidates left out, and held-out rows) fix the program's block shape. They
+    # were the slowest part of a cold check (35 s of 67 s on sweeps/monte_carlo.toml, mostly
+    # three compiles: benchmarks/RESULTS.md, session 35). Float64 is switched on in the helper
+    # thread only (jax.enable_x64 is thread-local; _compile_deep does it).
+    ahead = Ahead("ehss-deep-ahead")
     try:
         for ctrl in spec.controllers:
             certified[ctrl] = False
@@ -561,10 +517,10 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
                 y_d, rmse_d = np.concatenate([y_d, st["y"]]), np.concatenate([rmse_d, st["rmse"]])
             deep_in[ctrl] = (left, cols_d, y_d, rmse_d, st)
             if len(y_d):
-                ahead.submit(spec, ctrl, cols_d, chosen[ctrl], devices)
+                ahead.submit(_compile_deep, spec, ctrl, cols_d, chosen[ctrl], devices)
 
         # the deep checks, once every controller's candidates have run: each controller's float64
-        # program compiled on a helper thread meanwhile (_DeepAhead)
+        # program compiled on the helper thread meanwhile
         for ctrl in spec.controllers:
             left, cols_d, y_d, rmse_d, st = deep_in[ctrl]
             both = _deep_check(spec, ctrl, cols_d, y_d, rmse_d, chosen[ctrl], tol, devices) if len(y_d) else None
@@ -727,7 +683,7 @@ def _float64(spec):
 
 def _compile_deep(spec, ctrl, cols, n, devices) -> None:
     """Compile the program :func:`_deep_check` runs for these rows at the chosen count n (its
-    D and D + 1 share it: the count is a runtime value), now (:class:`_DeepAhead`'s job)."""
+    D and D + 1 share it: the count is a runtime value), now (the check's helper thread's job)."""
     from ..simulate import compile_ahead
 
     with jax.enable_x64(True):

@@ -119,54 +119,39 @@ def _chunk_inputs(spec: Spec, chunk: Chunk, samples: np.ndarray, shared: set):
 
 @contextlib.contextmanager
 def _compiling_ahead(spec: Spec, chunks, devices):
-    """While the block runs, a helper thread compiles, in the order a sweep needs them, the
-    accuracy check's probe programs after the first controller's and each controller's block
-    program (for ``chunks``, those still to run).
+    """While the block runs, a helper thread (:class:`ehss_jax._ahead.Ahead`) compiles, in the
+    order a sweep needs them, the accuracy check's probe programs after the first
+    controller's and each controller's block program (for ``chunks``, those still to run).
 
-    XLA compiles on about one core, so while the main thread compiles or runs, the helper's
-    compiles fill the other core (a cold ``make sweep`` compiled 9 programs, 31 s in all, one
-    after another). The main thread takes each executable when it is ready, or compiles it
-    itself if the helper has not started it. On leaving (an error included) the helper stops
-    after the compile it is in, so no compile outlives the sweep. Nothing where the process
-    may use a single core."""
-    import threading
-
-    from .._platform import usable_cores
+    The main thread takes each executable when it is ready, or compiles it itself if the helper
+    has not started it. On leaving (an error included) the helper stops after the compile it is
+    in, so no compile outlives the sweep."""
+    from .._ahead import Ahead
     from ..simulate import compile_ahead
 
-    if usable_cores() < 2 or not chunks:
+    if not chunks:
         yield
         return
-    first = {}
-    for c in chunks:
-        first.setdefault(c.controller, c)
-    samples, shared = plant_samples(spec), shared_columns(spec)
-    run = accuracy.resolved(spec, 1)  # any count: it is a runtime value of the programs
-    stop = threading.Event()
+    with Ahead("ehss-compile-ahead") as ahead:
+        if ahead.active:
+            first = {}
+            for c in chunks:
+                first.setdefault(c.controller, c)
+            samples, shared = plant_samples(spec), shared_columns(spec)
+            run = accuracy.resolved(spec, 1)  # any count: it is a runtime value of the programs
 
-    def block_program(ctrl, c):
-        cols, _, batch = _chunk_inputs(run, c, samples, shared)
-        compile_ahead(ctrl, run.config(ctrl), batch, _pad(cols["sample_id"], spec.chunk_size).astype(np.int32),
-                      _pad(cols["scenario_index"], spec.chunk_size).astype(np.int32), spec.seed, spec.block, devices)
+            def block_program(ctrl, c):
+                cols, _, batch = _chunk_inputs(run, c, samples, shared)
+                compile_ahead(ctrl, run.config(ctrl), batch,
+                              _pad(cols["sample_id"], spec.chunk_size).astype(np.int32),
+                              _pad(cols["scenario_index"], spec.chunk_size).astype(np.int32), spec.seed,
+                              spec.block, devices)
 
-    def work():
-        try:
             if spec.substeps == "auto":
-                accuracy.compile_probes_ahead(spec, spec.controllers[1:], None, devices, stop)
+                ahead.submit(accuracy.compile_probes_ahead, spec, spec.controllers[1:], None, devices, ahead.stop)
             for ctrl, c in first.items():
-                if stop.is_set():
-                    return
-                block_program(ctrl, c)
-        except Exception:  # only a head start: the main thread compiles whatever is missing
-            pass
-
-    t = threading.Thread(target=work, name="ehss-compile-ahead", daemon=True)
-    t.start()
-    try:
+                ahead.submit(block_program, ctrl, c)
         yield
-    finally:
-        stop.set()
-        t.join()
 
 
 CONDITION_COLUMNS = ("rmse_spread_mm", "ill_conditioned")
