@@ -80,6 +80,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "(then substeps auto chooses again, with the old rows' worst among its probes)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--chunk-size", type=int, help="rows per compiled batch (overrides the spec)")
+    p.add_argument("--block", type=int,
+                   help="rows computed together in one vector shape (overrides the spec; chunk-size must be a "
+                        "multiple). A GPU wants tens of thousands; part of the dataset's identity, since results "
+                        "depend on it at float rounding")
     p.add_argument("--gains", metavar="FILE.json|robust|nominal", action="append", default=[],
                    help="gains file, or a shipped set (robust, nominal), applied over the spec's gains "
                         "(repeatable, later ones win)")
@@ -416,7 +420,7 @@ def cmd_sweep(args) -> int:
         raise UsageError("--coordinator HOST:PORT is required with --num-processes > 1")
     if args.num_processes > 1 and args.overwrite:
         raise UsageError("--overwrite is not supported with several processes: clear the directory first")
-    spec = load_spec(args.spec, overrides={"chunk_size": args.chunk_size, "precision": args.precision,
+    spec = load_spec(args.spec, overrides={"chunk_size": args.chunk_size, "block": args.block, "precision": args.precision,
                                            "out": args.out, "conditioning": True if args.conditioning else None},
                      gains_files=args.gains)
     if spec.tune is not None:

@@ -165,6 +165,28 @@ def test_same_values_whatever_the_chunk_size(tmp_path, reference):
     assert_same_rows(load(tmp_path / "c10"), ref)
 
 
+def test_block_flag_overrides_the_spec_and_is_checked(tmp_path, capsys, reference):
+    _, ref = reference
+    spec = write_spec(tmp_path)
+    out = tmp_path / "b4"
+    assert cli.main(["sweep", str(spec), "--out", str(out), "--quiet", "--block", "4"]) == 0
+    meta = json.loads(pq.read_schema(out / "part-000000.parquet").metadata[b"ehss"])
+    assert meta["block"] == 4  # the spec says 2
+    got = load(out)
+    assert list(got.columns) == list(ref.columns) and len(got) == len(ref)
+    # another vector shape may round differently, nothing more
+    np.testing.assert_allclose(got["rmse_mm"], ref["rmse_mm"], rtol=1e-4)
+    for bad, field in ((["--block", "3"], "chunk_size = 8 does not fit block = 3"),
+                       (["--block", "0"], "block"), (["--block", "16", "--chunk-size", "8"], "block = 16")):
+        bad_out = tmp_path / f"bad{bad[1]}"
+        assert cli.main(["sweep", str(spec), "--out", str(bad_out), "--quiet", *bad]) == 2
+        assert field in capsys.readouterr().err
+        assert not bad_out.exists()  # refused before anything is written
+    # the block is part of the dataset's identity: a resume with another one is refused
+    assert cli.main(["sweep", str(spec), "--out", str(out), "--quiet"]) == 2
+    assert "holds a different dataset" in capsys.readouterr().err
+
+
 def test_block_programs_are_compiled_ahead_on_a_helper_thread(tmp_path, monkeypatch, reference):
     """With two cores or more, each controller's block program is handed to the helper thread
     (``ehss_jax._ahead.Ahead``) before the sweep needs it; with one, nothing runs beside the
