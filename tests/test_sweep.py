@@ -93,11 +93,34 @@ def test_rows_schema_and_readers(reference):
     assert ds.dataset(out, format="parquet").count_rows() == N_ROWS
     manifest = json.loads((out / "_manifest.json").read_text())
     assert manifest["complete"] and manifest["rows_present"] == N_ROWS
-    try:
-        import duckdb
-    except ImportError:
-        return
-    assert duckdb.sql(f"select count(*) from read_parquet('{out}/*.parquet')").fetchone()[0] == N_ROWS
+
+
+
+def test_duckdb_and_polars_open_the_dataset_as_it_is(reference):
+    """The promise is that DuckDB and polars read a dataset directory with no conversion: the
+    same rows, values and types as pandas (both are dev dependencies, so this never skips)."""
+    import duckdb
+    import polars as pl
+
+    out, df = reference
+    glob = f"{out}/*.parquet"
+    con = duckdb.connect()
+    assert con.execute(f"select count(*) from read_parquet('{glob}')").fetchall() == [(N_ROWS,)]
+    got = con.execute(f"select variation_id, controller, diverged, rmse_mm from read_parquet('{glob}') "
+                      "order by variation_id").df()
+    assert got["variation_id"].tolist() == df["variation_id"].tolist()
+    assert got["controller"].tolist() == df["controller"].tolist()
+    assert got["diverged"].tolist() == df["diverged"].tolist()
+    np.testing.assert_array_equal(got["rmse_mm"].to_numpy(), df["rmse_mm"].to_numpy())
+    per = dict(con.execute(f"select controller, count(*) from read_parquet('{glob}') group by controller").fetchall())
+    assert per == {"pid": N_ROWS // 2, "bsc": N_ROWS // 2}
+
+    for frame in (pl.read_parquet(glob), pl.scan_parquet(glob).collect()):
+        frame = frame.sort("variation_id")
+        assert frame.height == N_ROWS and frame.columns == list(df.columns)
+        assert frame.schema["diverged"] == pl.Boolean and frame.schema["controller"] == pl.String
+        np.testing.assert_array_equal(frame["rmse_mm"].to_numpy(), df["rmse_mm"].to_numpy())
+        assert frame["scenario"].to_list() == df["scenario"].tolist()
 
 
 def test_summary_reports_the_chatter_percentile(reference):
