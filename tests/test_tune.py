@@ -587,6 +587,34 @@ def test_a_bsc_design_is_a_wfc_start_through_the_nesting(tmp_path):
         assert g[n] == pytest.approx(0.1 * cfg.init[n], rel=1e-12) and g[n] > cfg.bounds[n][0]
 
 
+def test_a_shipped_sets_bsc_design_is_a_wfc_start_when_asked_for():
+    """``{ gains = "nominal", from = "bsc" }``: the set's BSC design through the nesting, although
+    the set holds w/FC gains too (the plain entry "nominal" gives those)."""
+    from ehss_jax.experiments.gains import shipped_gains
+
+    b = shipped_gains("nominal")["bsc"]
+    extra = 'starts = ["nominal", { gains = "nominal", from = "bsc" }, { gains = "nominal", from = "wfc" }]'
+    spec, cfg = spec_and_cfg(tune_text("wfc", tune_extra=extra))
+    (l0, own), (l1, nested), (l2, own2) = cfg.starts
+    assert l1 == "nominal (bsc)" and own2 == own
+    assert own == {n: shipped_gains("nominal")["wfc"][n] for n in cfg.gains}
+    w = spec.gains["wfc"]
+    assert nested["k1"] == b["k1"]
+    assert nested["k2s1"] + float(w.k2s2) == pytest.approx(b["k2"]) and nested["k3s1"] + float(w.k3s2) == pytest.approx(b["k3"])
+    own_parts = [n for n in cfg.gains if n not in ("k1", "k2s1", "k2s2", "k3s1", "k3s2")]
+    assert own_parts
+    for n in own_parts:
+        assert nested[n] == pytest.approx(0.1 * cfg.init[n], rel=1e-12)
+    for bad, message in (('{ gains = "nominal", from = "pid" }', "from = 'pid': allowed 'wfc', 'bsc'"),
+                         ('{ from = "bsc" }', "takes 'gains'"),
+                         ('{ gains = "nominal", form = "bsc" }', "takes 'gains'"),
+                         ('{ gains = 3, from = "bsc" }', "tune.starts\\[0\\].gains: expected a gains file")):
+        with pytest.raises(SpecError, match=message):
+            spec_and_cfg(tune_text("wfc", tune_extra=f"starts = [{bad}]"))
+    with pytest.raises(SpecError, match="from = 'bsc': allowed 'pid'"):
+        spec_and_cfg(tune_text("pid", tune_extra='starts = [{ gains = "nominal", from = "bsc" }]'))
+
+
 @pytest.mark.parametrize("starts,message", [('["missing.json"]', "tune.starts\\[0\\].*does not exist"),
                                             ("[3]", "tune.starts\\[0\\]"),
                                             ('"nominal"', "tune.starts")])

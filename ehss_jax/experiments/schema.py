@@ -154,7 +154,8 @@ TUNE: dict[str, Key] = {
     "max_evals": Key(float, 1.0, 1e9, doc="training-batch evaluations (a gradient counts its forward passes)"),
     "corners": Key(bool, doc="train on the box's directed corners too"),
     "validation_corners": Key(bool, doc="validate on the box's directed corners too"),
-    "starts": Key(list, doc="gains files or shipped sets whose gains are candidate starts"),
+    "starts": Key(list, doc="gains files or shipped sets whose gains are candidate starts, or tables "
+                            "{ gains = FILE-or-set, from = CONTROLLER } (w/FC: from = \"bsc\", through the nesting)"),
     "plants": Key(list, doc="ehss worst output directories whose found plants train too (on every scenario)"),
     "window_s": Key(float, 0.0, 1e4, lo_open=True, doc="shortest sensitivity window of method gradient [s]"),
     "sign_step": Key(float, 0.0, 2.0, doc="method gradient: the gradient's-sign step per gain tried when the "

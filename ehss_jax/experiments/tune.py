@@ -45,6 +45,10 @@ method and its budget. The procedure:
    them and ``init``. A BSC design is also a w/FC start, through the nesting (w/FC with
    BSC's k1, k2, k3 and its integral and adaptation gains at a tenth of their initial
    values: switched on a little, not off at their bounds, where no method moved them).
+   A file with no w/FC gains gives that start by itself; ``{ gains = "nominal", from =
+   "bsc" }`` takes a set's BSC design even where it holds w/FC gains too (on a box of
+   heavy masses and slow valves the nominal w/FC gains started at a training loss of 72 mm,
+   the nested nominal BSC design at 0.10 mm: benchmarks/RESULTS.md, session 37).
 6. The method (:mod:`.optimisers`) runs on a budgeted problem: wall time after
    compilation (``budget_s``) and/or training-batch evaluations (``max_evals``; a gradient
    counts :func:`nominal_grad_cost` of them). The result is the best training incumbent;
@@ -184,7 +188,8 @@ def tune_config(spec: Spec) -> TuneConfig:
     for i, ref in enumerate(t.get("plants", [])):
         cfg.plants += _found_plants(f"tune.plants[{i}]", ref, ctrl)
     for i, ref in enumerate(t.get("starts", [])):
-        cfg.starts.append((str(ref), _start_from(f"tune.starts[{i}]", ref, ctrl, base, cfg)))
+        label = f"{ref['gains']} ({ref.get('from', ctrl)})" if isinstance(ref, dict) and "gains" in ref else str(ref)
+        cfg.starts.append((label, _start_from(f"tune.starts[{i}]", ref, ctrl, base, cfg)))
     if cfg.method not in ("adam", "none") and cfg.budget_s is None and cfg.max_evals is None:
         raise SpecError(f"tune.budget_s or tune.max_evals: method {cfg.method} needs a budget "
                         "(wall seconds after compilation, or training-batch evaluations)")
@@ -215,12 +220,32 @@ def _start_from(where: str, ref, ctrl: str, base, cfg: TuneConfig) -> dict:
     from ..model.params import ParamError
     from .gains import read_gains_file
 
+    source = None  # which controller's gains to take: ctrl's own if the file has them, else the nested one
+    if isinstance(ref, dict):
+        # { gains = FILE-or-set, from = "bsc" }: a file that holds both controllers' gains
+        # (a shipped set) can still give w/FC the BSC design, through the nesting
+        extra = set(ref) - {"gains", "from"}
+        if extra or "gains" not in ref:
+            raise SpecError(f"{where}: a start table takes 'gains' (a gains file or shipped set) and optionally "
+                            f"'from' (a controller), got keys {sorted(ref)}")
+        source = ref.get("from", ctrl)
+        allowed = [ctrl] + ([_NESTED[ctrl]] if ctrl in _NESTED else [])
+        if source not in allowed:
+            raise SpecError(f"{where}.from = {source!r}: allowed {', '.join(map(repr, allowed))} "
+                            f"({ctrl}'s own gains" + (f", or {_NESTED[ctrl]}'s, which {ctrl} nests)" if ctrl in _NESTED
+                                                       else ")"))
+        ref = ref["gains"]
+        where = f"{where}.gains"
     if not isinstance(ref, str):
         raise SpecError(f"{where}: expected a gains file path or a shipped set name, got {ref!r}")
     try:
         given = read_gains_file(ref)
     except ParamError as exc:
         raise SpecError(f"{where}: {exc}") from None
+    if source is not None and source not in given:
+        raise SpecError(f"{where}: '{ref}' has no {source} gains")
+    if source is not None and source != ctrl:
+        given = {source: given[source]}  # the nested controller's design, even where ctrl's own is there
     if ctrl in given:
         full = {**base._asdict(), **given[ctrl]}
         vals = {n: float(full[n]) for n in cfg.gains}
