@@ -188,8 +188,7 @@ def tune_config(spec: Spec) -> TuneConfig:
     for i, ref in enumerate(t.get("plants", [])):
         cfg.plants += _found_plants(f"tune.plants[{i}]", ref, ctrl)
     for i, ref in enumerate(t.get("starts", [])):
-        label = f"{ref['gains']} ({ref.get('from', ctrl)})" if isinstance(ref, dict) and "gains" in ref else str(ref)
-        cfg.starts.append((label, _start_from(f"tune.starts[{i}]", ref, ctrl, base, cfg)))
+        cfg.starts.append(_start_from(f"tune.starts[{i}]", ref, ctrl, base, cfg))
     if cfg.method not in ("adam", "none") and cfg.budget_s is None and cfg.max_evals is None:
         raise SpecError(f"tune.budget_s or tune.max_evals: method {cfg.method} needs a budget "
                         "(wall seconds after compilation, or training-batch evaluations)")
@@ -215,12 +214,14 @@ _NESTED = {"wfc": "bsc"}
 NESTED_OWN_SHARE = 0.1
 
 
-def _start_from(where: str, ref, ctrl: str, base, cfg: TuneConfig) -> dict:
-    """The tuned gains of a candidate start given by a gains file or shipped set, clipped to the bounds."""
+def _start_from(where: str, ref, ctrl: str, base, cfg: TuneConfig) -> tuple[str, dict]:
+    """(label, tuned gains) of a candidate start given by a gains file or shipped set, or a table
+    naming one and the controller to take, the gains clipped to the bounds."""
     from ..model.params import ParamError
     from .gains import read_gains_file
 
     source = None  # which controller's gains to take: ctrl's own if the file has them, else the nested one
+    label = str(ref)
     if isinstance(ref, dict):
         # { gains = FILE-or-set, from = "bsc" }: a file that holds both controllers' gains
         # (a shipped set) can still give w/FC the BSC design, through the nesting
@@ -235,7 +236,7 @@ def _start_from(where: str, ref, ctrl: str, base, cfg: TuneConfig) -> dict:
                             f"({ctrl}'s own gains" + (f", or {_NESTED[ctrl]}'s, which {ctrl} nests)" if ctrl in _NESTED
                                                        else ")"))
         ref = ref["gains"]
-        where = f"{where}.gains"
+        where, label = f"{where}.gains", f"{ref} ({source})"
     if not isinstance(ref, str):
         raise SpecError(f"{where}: expected a gains file path or a shipped set name, got {ref!r}")
     try:
@@ -267,7 +268,7 @@ def _start_from(where: str, ref, ctrl: str, base, cfg: TuneConfig) -> dict:
     else:
         raise SpecError(f"{where}: '{ref}' has no {ctrl} gains"
                         + (f" (nor {_NESTED[ctrl]} gains, which {ctrl} nests)" if ctrl in _NESTED else ""))
-    return {n: float(np.clip(v, *cfg.bounds[n])) for n, v in vals.items()}
+    return label, {n: float(np.clip(v, *cfg.bounds[n])) for n, v in vals.items()}
 
 
 def _found_plants(where: str, ref, ctrl: str) -> list[dict]:
