@@ -497,13 +497,24 @@ def cmd_tune(args) -> int:
     info = run_tune(spec, cfg, args.out, log=say, quiet=args.quiet)
     mem = info["peak_bytes_step"]
     print(f"{info['controller']} by {info['method']}: loss {info['loss_before']:.4g} -> {info['loss_after']:.4g} "
-          f"(training), validation {info['validation_before']:.4g} -> {info['validation_after']:.4g} "
+          f"(training{picked_start(info)}), validation {info['validation_before']:.4g} -> {info['validation_after']:.4g} "
           f"({info['stopped']}); {info['evaluations']:g} evaluations, {info['closed_loops_spent']:.0f} closed "
           f"loops, {info['wall_s']:.1f} s + {info['compile_s']:.1f} s compile"
           + (f", step program {mem / 2**20:.2f} MiB (XLA memory analysis)" if mem else ""))
     print("tuned gains: " + ", ".join(f"{k} = {v:.5g}" for k, v in info["gains_after"].items()))
     print(f"wrote {info['out_dir']}/gains.json, history.parquet, summary.json")
     return 0
+
+
+def picked_start(info: dict) -> str:
+    """Where the method began, when a candidate start beat the spec's own gains: the summary's
+    "loss before" is the spec's gains' loss, and beside a picked start's it would overstate
+    what the tuning did (tune_wfc: 18.4 mm for the w/FC gains, 0.168 for the nested BSC design
+    every method begins from)."""
+    label = info.get("start", "init")
+    if label == "init" or label not in info.get("start_losses", {}):
+        return ""
+    return f"; began from the start {label}, {info['start_losses'][label]:.4g}"
 
 
 def cmd_worst(args) -> int:

@@ -142,3 +142,15 @@ def test_gains_file_round_trip(capsys, tmp_path):
                        "--sensors", "clean")
     assert rc == rc2 == 0
     assert json.loads(out)["rmse_mm"] == json.loads(out2)["rmse_mm"]
+
+
+def test_the_tune_line_names_a_picked_start_and_its_loss():
+    """`ehss tune` prints the spec's gains' loss as "loss before". Where a candidate start was
+    picked, the line says which and what it scored, so 18.4 -> 0.026 is not read as the tuner's
+    work when it began at 0.168 (tune_wfc's nested BSC start)."""
+    from ehss_jax.cli import picked_start
+
+    info = {"start": "nominal (bsc)", "start_losses": {"init": 18.3968, "nominal (bsc)": 0.167865}}
+    assert picked_start(info) == "; began from the start nominal (bsc), 0.1679"
+    assert picked_start({"start": "init", "start_losses": {"init": 18.4}}) == ""
+    assert picked_start({}) == ""
