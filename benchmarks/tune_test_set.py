@@ -89,7 +89,7 @@ def main(argv=None):
         substeps = max(json.loads((designs[k] / "summary.json").read_text())["substeps"]
                        for k in designs if k[0] in seeds)
 
-    score, train = {}, {}
+    score, own_val = {}, {}
     with tempfile.TemporaryDirectory() as tmp:
         for s in seeds:
             for m in methods:
@@ -103,8 +103,8 @@ def main(argv=None):
                 spec = accuracy.resolved(dataclasses.replace(spec, seed=args.test_seed - 1_000_003), substeps)
                 info = run_tune(spec, cfg, Path(tmp) / f"{s}-{m}", log=lambda x: None, quiet=True)
                 score[(s, m)] = info["validation_after"]
-                train[(s, m)] = json.loads((d / "summary.json").read_text())["validation_after"]
-                print(f"seed {s} {m:12s} test {score[(s, m)]:.5g}  (its own validation {train[(s, m)]:.5g})", flush=True)
+                own_val[(s, m)] = json.loads((d / "summary.json").read_text())["validation_after"]
+                print(f"seed {s} {m:12s} test {score[(s, m)]:.5g}  (its own validation {own_val[(s, m)]:.5g})", flush=True)
 
     n_test = info["validation_runs"]
     lines = [f"\n### {base.name}: every design on one test set ({datetime.date.today().isoformat()})\n",
@@ -114,9 +114,9 @@ def main(argv=None):
              "Test loss (the run's own validation loss in parentheses):\n",
              "| seed | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
     for s in seeds:
-        lines.append(f"| {s} | " + " | ".join(f"{score[(s, m)]:.5g} ({train[(s, m)]:.4g})" for m in methods) + " |")
+        lines.append(f"| {s} | " + " | ".join(f"{score[(s, m)]:.5g} ({own_val[(s, m)]:.4g})" for m in methods) + " |")
     mean = {m: float(np.mean([score[(s, m)] for s in seeds])) for m in methods}
-    vmean = {m: float(np.mean([train[(s, m)] for s in seeds])) for m in methods}
+    vmean = {m: float(np.mean([own_val[(s, m)] for s in seeds])) for m in methods}
     lines.append("| mean | " + " | ".join(f"{mean[m]:.5g} ({vmean[m]:.4g})" for m in methods) + " |")
     if "gradient" in methods:
         for m in methods:
