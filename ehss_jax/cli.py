@@ -212,20 +212,27 @@ def _substeps_from(args):
     return check_flag("--substeps", n, SPEC["substeps"])
 
 
-def _config_from(args, record_every=0):
-    """The SimConfig of the flags; with --substeps auto its count is a placeholder (resolve it first)."""
+def _config_from(args, settle: float, record_every=None):
+    """The SimConfig of the flags; with --substeps auto its count is a placeholder (resolve it first).
+
+    ``settle``: the scenario's settle time [s]; the metrics ignore the samples before it, so a
+    duration that does not pass it would leave every metric empty. ``record_every``: None when
+    no trajectory is recorded."""
     from .model.params import SimConfig
 
     substeps = _substeps_from(args)
     check_flag("--duration", args.duration, SPEC["duration"])
+    if args.duration <= settle:
+        raise UsageError(f"--duration = {args.duration:g} s must be longer than the scenario's settle time "
+                         f"({settle:g} s): the metrics ignore the samples before it")
     check_flag("--rate", args.rate, SPEC["rate"])
     check_flag("--seed", args.seed, SPEC["seed"])
+    if record_every is not None:
+        check_flag("--record-every", record_every, CLI["record_every"])
     config = SimConfig(duration=args.duration, rate=args.rate, substeps=1 if substeps == "auto" else substeps,
-                       precision=args.precision, record_every=record_every)
+                       precision=args.precision, record_every=record_every or 0)
     if config.n_steps < 1:
         raise UsageError("--duration * --rate gives no sample: increase --duration or --rate")
-    if record_every:
-        check_flag("--record-every", record_every, CLI["record_every"])
     if record_every and config.n_steps % record_every:
         raise UsageError(f"--record-every = {record_every} must be >= 1 and divide the {config.n_steps} samples")
     return config
@@ -246,7 +253,8 @@ def cmd_simulate(args) -> int:
     from .simulate import TRAJ_FIELDS, row_key, simulate_jit
 
     setup = _setup_from(args, args.scenario)
-    config = _config_from(args, record_every=args.record_every if args.trajectory else 0)
+    config = _config_from(args, float(setup.scenario.settle),
+                          record_every=args.record_every if args.trajectory else None)
     if args.trajectory and not args.trajectory.endswith(".parquet"):
         raise UsageError(f"--trajectory = '{args.trajectory}' must name a .parquet file")
     t0 = time.perf_counter()
@@ -293,7 +301,7 @@ def cmd_table(args) -> int:
     from .experiments.table import format_table, ordering, run_table, write_parquet
 
     setup = _setup_from(args)
-    config = _config_from(args)
+    config = _config_from(args, float(setup.scenario.settle))
     if args.out and not args.out.endswith(".parquet"):
         raise UsageError(f"--out = '{args.out}' must name a .parquet file")
     from .experiments.gains import DEFAULT_SET

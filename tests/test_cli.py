@@ -40,6 +40,12 @@ BAD = [
     (("simulate", "--controller", "pid", "--set", "plant"), "plant"),
     (("simulate", "--controller", "pid", "--duration", "-1"), "--duration"),
     (("simulate", "--controller", "pid", "--substeps", "0"), "--substeps"),
+    # every metric ignores the samples before the settle time (1 s): a run that ends there has none
+    (("simulate", "--controller", "pid", "--duration", "1"), "--duration"),
+    (("simulate", "--controller", "pid", "--duration", "1.5", "--set", "scenario.settle=2"), "--duration"),
+    (("table", "--duration", "0.5"), "--duration"),
+    (("simulate", "--controller", "pid", "--record-every", "0"), "--record-every"),
+    (("simulate", "--controller", "pid", "--record-every", "-3"), "--record-every"),
     (("table", "--set", "scenario.amp=0.01"), "scenario.amp"),
     (("table", "--set", "wfc.k1=-5"), "wfc.k1"),
 ]
