@@ -8,7 +8,13 @@ as ``ehss tune`` does, and the verdict is on the mean validation loss. The table
 appended to benchmarks/RESULTS.md; histories go to results/tune_seeds/<spec>/<seed>/<method>/.
 
 Usage: python benchmarks/tune_seeds.py SPEC.toml [...] [--seeds 4,11,12,13] [--methods gradient,nelder-mead]
-       [--budget-s S] [--max-evals N] [--out FILE]
+       [--budget-s S] [--max-evals N] [--out FILE] [--tag NAME] [--replace]
+
+A folder that already holds a run is not overwritten unless ``--replace`` is given: the
+scripts that score designs afterwards (``tune_test_set.py``) and the figures in RESULTS.md
+point at these folders, and a variant run under the same spec name (an experiment on a copy
+of the spec) would otherwise replace the runs it is meant to be compared with. ``--tag``
+names the folder (default: the spec's name), for such a variant.
 
 With ``--budget-s`` alone the spec's ``max_evals`` still applies, so a method that is quick per
 evaluation may stop before the wall time is spent; ``--max-evals`` set high lets every method
@@ -54,7 +60,11 @@ def main(argv=None):
     ap.add_argument("--budget-s", type=float, default=None, help="wall-time budget per run (default: the spec's)")
     ap.add_argument("--max-evals", type=float, default=None, help="evaluation budget per run (default: the spec's)")
     ap.add_argument("--out", default="benchmarks/RESULTS.md")
+    ap.add_argument("--tag", default=None, help="folder name under results/tune_seeds (default: the spec's name)")
+    ap.add_argument("--replace", action="store_true", help="overwrite runs already in the folders")
     args = ap.parse_args(argv)
+    if args.tag is not None and len(args.specs) > 1:
+        ap.error("--tag names one spec's folder: give one spec")
     import ehss_jax
 
     ehss_jax.configure_cpu()
@@ -67,11 +77,21 @@ def main(argv=None):
              + (f" --max-evals {args.max_evals:g}" if args.max_evals else "")
              + f"`; JAX {jax.__version__} on {jax.devices()[0].platform}. Validation loss of each method's final "
              "gains; the verdict is on the mean over the seeds.\n"]
+    plans = []
     for path in args.specs:
         base, cfg = load_tune(path)
         cfg = tune_overrides(cfg, budget_s=args.budget_s, max_evals=args.max_evals)
         # runs under another budget keep their own folders (the spec's own budget: the plain name)
-        tag = base.name + (f"-{cfg.budget_s:g}s" if args.budget_s else "") + (f"-{cfg.max_evals:g}e" if args.max_evals else "")
+        tag = (args.tag or base.name) + (f"-{cfg.budget_s:g}s" if args.budget_s else "") \
+            + (f"-{cfg.max_evals:g}e" if args.max_evals else "")
+        plans.append((path, base, cfg, tag))
+    taken = [d for _, _, _, tag in plans for seed in seeds for m in methods
+             if (d := Path("results/tune_seeds") / tag / str(seed) / m / "summary.json").exists()]
+    if taken and not args.replace:
+        print(f"tune_seeds: {len(taken)} run(s) already there, e.g. {taken[0].parent}; pass --replace to "
+              "overwrite them, or --tag NAME for a folder of this run's own", file=sys.stderr)
+        return 2
+    for path, base, cfg, tag in plans:
         val = {m: [] for m in methods}
         for seed in seeds:
             spec, _ = with_seed(path, seed)
