@@ -514,6 +514,7 @@ def test_tuned_gains_file_round_trips_into_table(tmp_path, capsys):
     ("sign_step = 3.0", "tune.sign_step = 3.0 is out of range"),
     ("pathwise_fallback = 1", "tune.pathwise_fallback: expected"),
     ("chatter_weight = -0.1", "tune.chatter_weight = -0.1 is out of range"),
+    ("unstable_efolds = 0.0", "tune.unstable_efolds = 0.0 is out of range"),
 ])
 def test_bad_tune_spec(extra, message):
     text = tune_text("pid")

@@ -165,6 +165,9 @@ TUNE: dict[str, Key] = {
     "batch_trials": Key(bool, doc="methods gradient and cmaes: the line search's first trials (1, 2 and 4 times "
                         "the step), or CMA-ES's population, in batched forward passes, each point charged one evaluation"),
     "stability": Key(bool, doc="method gradient: an unstable run's gradient is its linearised loop's stabilising direction"),
+    "unstable_efolds": Key(float, 0.0, 1e3, lo_open=True, doc="method gradient with stability: a run counts as "
+                           "unstable (and takes its stabilising direction) where its linearised loop grows by more "
+                           "than this many e-folds over the run (growth rate x duration)"),
     "quantiser": Key(str, choices=("straight-through", "noise"), doc="method gradient: differentiate the position "
                      "quantiser straight through, or its additive-noise model (variance q^2/12)"),
     "log_sensitivity_cap": Key(float, 0.0, 1e6, doc="method gradient: each run's derivative at most this many times "

@@ -120,6 +120,7 @@ class TuneConfig:
     expand: bool = False  # method gradient: a step that lowers the loss is doubled while that lowers it more
     batch_trials: bool = False  # gradient: each line search's first trials, cmaes: its population, in batched passes
     stability: bool = True  # method gradient: stability-informed per-run gradients (make_runs)
+    unstable_efolds: float = 1.0  # method gradient with stability: the growth x duration above which a run is unstable
     quantiser: str = "straight-through"  # method gradient: the quantiser's derivative ("noise": _smoothed)
     log_sensitivity_cap: float = 50.0  # method gradient: a run's derivative at most this times its value (_capped_gradient)
     pathwise_fallback: bool = True  # method gradient with stability: the plain gradient where the informed one fails
@@ -473,7 +474,7 @@ def make_runs(spec: Spec, cfg: TuneConfig, config: SimConfig):
                "median_rmse_mm": jnp.nanmedian(jnp.where(div, jnp.nan, m.rmse_mm)),
                "rows": {"needed": needed, "tail": tail}}  # per run (the tail gradient's plan)
         if growth is not None:
-            aux["n_unstable"] = jnp.sum(growth > 1.0 / config.duration)
+            aux["n_unstable"] = jnp.sum(growth > cfg.unstable_efolds / config.duration)
         return jnp.stack([r, over, u]), aux
 
     return runs
@@ -544,7 +545,7 @@ def _stabilising(phi, cfg, setup, config, terms, direction=None):
     """The per-run terms with an unstable run's derivative replaced by its stabilising direction.
 
     A run whose frozen linearised loop grows (:func:`ehss_jax.stability.loop_growth` above
-    1/duration: e-fold or more over the run) limit-cycles or chatters against the valve; its
+    ``unstable_efolds``/duration: by that many e-folds or more over the run; 1 by default) limit-cycles or chatters against the valve; its
     pathwise derivative is that of a chaotic time average and points nowhere useful, while
     its error is set by the instability (benchmarks/RESULTS.md, issue 12). For such a run each term T keeps its
     value and takes the derivative ``T * d(growth)/|d(growth)|``: per log unit of gains
@@ -561,8 +562,10 @@ def _stabilising(phi, cfg, setup, config, terms, direction=None):
     gr, J = _growth_direction(ph0, cfg, setup, config) if direction is None else direction
     norm = jnp.sqrt(jnp.sum(J * J, axis=1)) + jnp.finfo(J.dtype).tiny
     # a growth below 1/duration amplifies less than e-fold over the run, so it cannot be what sets
-    # the run's error (and a neutral mode, e.g. LuGre's memory at rest, measures about 0)
-    unstable = gr > 1.0 / config.duration
+    # the run's error (and a neutral mode, e.g. LuGre's memory at rest, measures about 0).
+    # tune.unstable_efolds raises the bar: to set the error an instability must amplify the
+    # sensors' um-level noise to the run's 0.1-mm-level error, about e^5 over the run
+    unstable = gr > cfg.unstable_efolds / config.duration
     step = jnp.sum(J * (phi - ph0), axis=-1) / norm  # value 0; derivative: the unit direction J/|J|
     out = tuple(jnp.where(unstable, jax.lax.stop_gradient(T) * (1.0 + step), T) for T in terms)
     return (*out, gr)
