@@ -205,12 +205,14 @@ def test_a_table_of_counts_runs_each_controller_at_its_own(tmp_path):
 
 
 def test_simulate_reports_its_substeps_and_accuracy(capsys):
-    assert cli.main(["simulate", "--controller", "pid", "--duration", "0.5", "--sensors", "clean",
+    # a short run (metrics after 0.2 s): a run that ends at the settle time is refused
+    short = ["--duration", "0.5", "--set", "scenario.settle=0.2"]
+    assert cli.main(["simulate", "--controller", "pid", *short, "--sensors", "clean",
                      "--precision", "float64"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["accuracy"]["certified"] and out["accuracy"]["max_dev_um"] <= 1.0
     assert out["substeps"] in accuracy.CANDIDATES
-    assert cli.main(["simulate", "--controller", "pid", "--duration", "0.5", "--substeps", "7"]) == 0
+    assert cli.main(["simulate", "--controller", "pid", *short, "--substeps", "7"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["substeps"] == 7 and "accuracy" not in out
     assert cli.main(["simulate", "--controller", "pid", "--substeps", "many"]) == 2
