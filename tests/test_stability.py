@@ -253,11 +253,11 @@ def test_stability_informed_gradient(informed):
     # tune.unstable_efolds raises the bar: a run is unstable where growth x duration exceeds it.
     # Set between the flagged runs' growths, it must flag exactly those above it (from G, here).
     efolds = G[grows, 0] * spec.duration
-    bar = float(np.median(efolds)) if len(efolds) > 1 else float(efolds[0]) * 0.5
+    bar = float(np.median(efolds))
     high = dataclasses.replace(cfg, unstable_efolds=bar)
     d_bar = np.asarray(jax.jit(jax.jacfwd(lambda p: _stabilising(p, high, setup, config, (ones, ones))[0]))(phi))
     above = G[:, 0] * spec.duration > bar
-    assert 1 <= above.sum() < grows.sum() or len(efolds) == 1  # the bar splits the flagged runs
+    assert 1 <= above.sum() < grows.sum()  # the bar splits the flagged runs
     np.testing.assert_array_equal(np.linalg.norm(d_bar, axis=1) > 0.99, above)
     np.testing.assert_allclose(d_bar[above], d_fwd[above], rtol=1e-7, atol=1e-12)
     np.testing.assert_array_equal(d_bar[~above], 0.0)

@@ -474,7 +474,7 @@ def make_runs(spec: Spec, cfg: TuneConfig, config: SimConfig):
                "median_rmse_mm": jnp.nanmedian(jnp.where(div, jnp.nan, m.rmse_mm)),
                "rows": {"needed": needed, "tail": tail}}  # per run (the tail gradient's plan)
         if growth is not None:
-            aux["n_unstable"] = jnp.sum(growth > cfg.unstable_efolds / config.duration)
+            aux["n_unstable"] = jnp.sum(_unstable(growth, cfg, config))
         return jnp.stack([r, over, u]), aux
 
     return runs
@@ -541,6 +541,11 @@ def field_gradient(grad, direction, informed: bool, k: int, dtype):
     return g
 
 
+def _unstable(growth, cfg: TuneConfig, config: SimConfig):
+    """Which runs the informed field counts as unstable: growth x duration above ``tune.unstable_efolds``."""
+    return growth > cfg.unstable_efolds / config.duration
+
+
 def _stabilising(phi, cfg, setup, config, terms, direction=None):
     """The per-run terms with an unstable run's derivative replaced by its stabilising direction.
 
@@ -565,7 +570,7 @@ def _stabilising(phi, cfg, setup, config, terms, direction=None):
     # the run's error (and a neutral mode, e.g. LuGre's memory at rest, measures about 0).
     # tune.unstable_efolds raises the bar: to set the error an instability must amplify the
     # sensors' um-level noise to the run's 0.1-mm-level error, about e^5 over the run
-    unstable = gr > cfg.unstable_efolds / config.duration
+    unstable = _unstable(gr, cfg, config)
     step = jnp.sum(J * (phi - ph0), axis=-1) / norm  # value 0; derivative: the unit direction J/|J|
     out = tuple(jnp.where(unstable, jax.lax.stop_gradient(T) * (1.0 + step), T) for T in terms)
     return (*out, gr)
