@@ -43,6 +43,32 @@ def test_shipped_specs():
     assert t2.n_rows == 15 and t2.n_plants == 1
 
 
+
+def test_the_robust_specs_are_one_procedure_over_the_monte_carlo_box():
+    """Issue 12 item 4: the robust default gains come from one procedure applied equally to the
+    three controllers, over the default sweep's box. Read as plain TOML (not through the spec
+    parser), so a setting changed in one spec only fails here, whatever the parser does with it."""
+    import tomllib
+
+    raw = {c: tomllib.loads((ROOT / f"sweeps/robust_{c}.toml").read_text()) for c in ("pid", "bsc", "wfc")}
+    mc = tomllib.loads((ROOT / "sweeps/monte_carlo.toml").read_text())
+    per_controller_top = {"name", "description", "controllers"}
+    per_controller_tune = {"gains", "mode", "starts"}  # what is tuned, the cheaper derivative mode, w/FC's nested starts
+    for c, d in raw.items():
+        assert d["controllers"] == [c] and d["name"] == f"robust_{c}"
+        assert d["params"] == mc["params"], c  # the Monte Carlo's whole uncertainty box
+        for k in ("scenarios", "sensors", "duration", "settle", "rate"):
+            assert d[k] == mc[k], (c, k)
+    ref = raw["pid"]
+    for c in ("bsc", "wfc"):
+        d = raw[c]
+        tune = {k: v for k, v in d["tune"].items() if k not in per_controller_tune}
+        assert tune == {k: v for k, v in ref["tune"].items() if k not in per_controller_tune}, c
+        assert {k for k in set(d) | set(ref) if k != "tune" and d.get(k) != ref.get(k)} <= per_controller_top, c
+    # the informed field's bar measured for all three (benchmarks/RESULTS.md, sessions 39 and 40)
+    assert {d["tune"].get("unstable_efolds") for d in raw.values()} == {5.0}
+
+
 BAD = {
     "unknown top key": ('chunk_sise = 4', "did you mean 'chunk_size'"),
     "unknown parameter": ('[params.plant]\nmas = 3', "did you mean 'plant.m'"),
