@@ -234,7 +234,7 @@ def _config_from(args, settle: float, record_every=None):
     if config.n_steps < 1:
         raise UsageError("--duration * --rate gives no sample: increase --duration or --rate")
     if record_every and config.n_steps % record_every:
-        raise UsageError(f"--record-every = {record_every} must be >= 1 and divide the {config.n_steps} samples")
+        raise UsageError(f"--record-every = {record_every} must divide the run's {config.n_steps} samples")
     return config
 
 

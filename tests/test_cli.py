@@ -46,6 +46,7 @@ BAD = [
     (("table", "--duration", "0.5"), "--duration"),
     (("simulate", "--controller", "pid", "--record-every", "0"), "--record-every"),
     (("simulate", "--controller", "pid", "--record-every", "-3"), "--record-every"),
+    (("simulate", "--controller", "pid", "--record-every", "3"), "must divide the run's 8000 samples"),
     (("table", "--set", "scenario.amp=0.01"), "scenario.amp"),
     (("table", "--set", "wfc.k1=-5"), "wfc.k1"),
 ]
