@@ -1,6 +1,7 @@
 """Sweep specs: shipped specs, every class of bad spec (exit 2, nothing written), samplers, the variation table."""
 
 import textwrap
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -43,13 +44,10 @@ def test_shipped_specs():
     assert t2.n_rows == 15 and t2.n_plants == 1
 
 
-
 def test_the_robust_specs_are_one_procedure_over_the_monte_carlo_box():
     """Issue 12 item 4: the robust default gains come from one procedure applied equally to the
     three controllers, over the default sweep's box. Read as plain TOML (not through the spec
     parser), so a setting changed in one spec only fails here, whatever the parser does with it."""
-    import tomllib
-
     raw = {c: tomllib.loads((ROOT / f"sweeps/robust_{c}.toml").read_text()) for c in ("pid", "bsc", "wfc")}
     mc = tomllib.loads((ROOT / "sweeps/monte_carlo.toml").read_text())
     per_controller_top = {"name", "description", "controllers"}
