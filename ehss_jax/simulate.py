@@ -42,6 +42,11 @@ TWO_PI = 2.0 * jnp.pi
 # which moves every row whose chambers reach a rail.
 ENGINE_REVISION = 2
 
+# The noise each of the loop's four normals drives, and the parameter that scales it
+# (``SimConfig.noiseless`` names channels known to be zero, whose normals are not drawn).
+NOISE_SCALES = {"position": "sensors.pos_noise", "pressure": "sensors.p_noise", "load": "load.rand_std"}
+_NORMAL_CHANNELS = ("position", "pressure", "pressure", "load")
+
 TRAJ_FIELDS = ("t", "x1d", "y", "e", "u", "u_applied", "v", "P1", "P2", "z", "xv", "x2_meas")
 
 
@@ -139,6 +144,14 @@ def simulate(controller: str, gains, params: Params, scenario: Scenario, key, co
     if lam_static is not None:
         # a run whose lam is not the compiled-in exponent must not pass for a valid one
         x0 = jnp.where(params.friction.lam == lam_static, x0, jnp.nan)
+    unknown = set(config.noiseless) - set(NOISE_SCALES)
+    if unknown:
+        raise ValueError(f"noiseless: unknown channel(s) {', '.join(sorted(unknown))}; allowed: {', '.join(NOISE_SCALES)}")
+    for ch in config.noiseless:
+        group, field = NOISE_SCALES[ch].split(".")
+        # a run with this noise, simulated without it, must not pass for a valid one
+        x0 = jnp.where(getattr(getattr(params, group), field) == 0, x0, jnp.nan)
+    need = tuple(ch not in config.noiseless for ch in _NORMAL_CHANNELS)
     coef = plant_mod.coefficients(params, m_true, jnp.asarray(h, dtype), lam=lam_static)
     cs0 = ctrl.init(gains, model, dtype)
     aux0 = jnp.zeros(6, dtype=dtype).at[_YM_PREV].set(x0[0])
@@ -153,7 +166,7 @@ def simulate(controller: str, gains, params: Params, scenario: Scenario, key, co
         # The next sample's noise, computed here and carried: a value that crosses the loop is
         # stored once, whereas XLA fuses the 20 integer rounds into every consumer of the
         # normals (9 copies of them, 2x slower closed loop, when drawn and used in one step).
-        noise32_next = noise_mod.normals4(key, k + 1)
+        noise32_next = noise_mod.normals4(key, k + 1, need)
         meas, ym, vf, ref, cs_new, u, u_ok, u_app = control_sample(
             ctrl, x, cs, aux[_YM_PREV], aux[_VF], aux[_U_PREV], noise, t, gains, params, scenario, model, T)
         us = jnp.clip(u_app, -p.umax, p.umax)
@@ -186,7 +199,7 @@ def simulate(controller: str, gains, params: Params, scenario: Scenario, key, co
             rec = jnp.stack([t, ref[0], x[0], e, u, us, x[1], x[2], x[3], x[4], x[5], meas[1]])
         return (x_next, cs_next, aux_next, acc, noise32_next), rec
 
-    carry0 = ((x0, cs0, aux0, acc0, noise_mod.normals4(key, 0)), jnp.int32(0))
+    carry0 = ((x0, cs0, aux0, acc0, noise_mod.normals4(key, 0, need)), jnp.int32(0))
 
     # The sample counter is carried rather than scanned over, so nothing in the program grows
     # with the horizon when no trajectory is recorded (an arange of n_steps would).

@@ -341,3 +341,43 @@ def test_spec_config_compiles_in_lam_only_when_no_row_can_differ():
     assert parse_spec(base + "[params.friction]\nlam = { values = [1.5, 2.0] }\n").config().stribeck_exponent is None
     assert parse_spec(base + "[sampling]\nn = 4\n[params.friction]\nlam = { dist = \"uniform\", low = 1.5, high = 2.5 }\n"
                       ).config().stribeck_exponent is None
+
+
+def test_noiseless_channels_change_no_value_and_flag_a_run_with_that_noise():
+    """A channel compiled out draws no normals: zero-noise runs keep their metrics, and a run whose
+    scale is not zero there is flagged diverged rather than run without its noise."""
+    from ehss_jax.model.params import SENSOR_PRESETS
+
+    s = SENSOR_PRESETS["bench"]
+    n = 4
+    sens = s._replace(pos_noise=np.array([0.0, 0.0, 0.0, 1e-6]), p_noise=np.array([0.0, 0.0, 0.0, 0.0]))
+    load = SETUP.params.load._replace(rand_std=np.array([0.0, 0.0, 0.0, 0.0]), rand_bw=20.0)
+    prm = SETUP.params._replace(sensors=sens, load=load,
+                                plant=SETUP.params.plant._replace(m=np.array([40.0, 60.0, 80.0, 40.0])))
+    keys = jax.random.split(KEY, n)
+    for ctrl in ("pid", "wfc"):
+        full = metrics_dict(E.simulate_batch(ctrl, SETUP.gains(ctrl), prm, SCEN, keys,
+                                             SHORT._replace(precision="float32")).metrics)
+        quiet = metrics_dict(E.simulate_batch(ctrl, SETUP.gains(ctrl), prm, SCEN, keys,
+                                              SHORT._replace(precision="float32",
+                                                             noiseless=("position", "pressure", "load"))).metrics)
+        assert not full["diverged"].any()
+        # the zero-noise rows: the same values (a zero scale times a normal is zero either way)
+        np.testing.assert_allclose(quiet["rmse_mm"][:3], full["rmse_mm"][:3], rtol=1e-6, atol=0)
+        # the row with position noise is not silently simulated without it
+        assert quiet["diverged"][3] and np.isnan(quiet["rmse_mm"][3]) and not quiet["diverged"][:3].any()
+    with pytest.raises(ValueError, match="noiseless: unknown channel"):
+        E.simulate_batch("pid", SETUP.pid, prm, SCEN, keys, SHORT._replace(noiseless=("velocity",)))
+
+
+def test_spec_noiseless_follows_the_spec_structure():
+    from ehss_jax.experiments.spec import parse_spec
+
+    base = 'name = "x"\nduration = 1.0\nsettle = 0.5\nscenarios = ["s30_050"]\n'
+    # bench sensors: no position noise (a quantiser only) and no random load, pressure noise on
+    assert parse_spec(base).noiseless == ("position", "load")
+    assert parse_spec(base + 'sensors = "clean"\n').noiseless == ("position", "pressure", "load")
+    assert parse_spec(base + "[params.sensors]\npos_noise = 1e-6\n").noiseless == ("load",)
+    varied = parse_spec(base + "[sampling]\nn = 4\n[params.load]\nrand_std = { dist = \"uniform\", low = 0.0, high = 10.0 }\n")
+    assert varied.noiseless == ("position",)
+    assert varied.sweep_config().noiseless == ("position",) and varied.config().noiseless == ()

@@ -56,3 +56,16 @@ def test_noise_is_a_function_of_key_and_sample_only():
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, np.asarray(jnp.stack(noise.normals4(key, 124))))
     assert not np.array_equal(a, np.asarray(jnp.stack(noise.normals4(jax.random.key(8), 123))))
+
+
+def test_words_not_needed_are_zero_and_the_others_unchanged():
+    key = jax.random.key(3)
+    full = [np.asarray(w) for w in noise.normals4(key, 57)]
+    for need in [(True, False, True, False), (False, False, True, True), (False, True, False, False),
+                 (False, False, False, False)]:
+        part = [np.asarray(w) for w in noise.normals4(key, 57, need)]
+        for j in range(4):
+            if need[j]:
+                np.testing.assert_array_equal(part[j], full[j])
+            else:
+                assert part[j] == 0.0

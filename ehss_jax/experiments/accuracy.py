@@ -321,7 +321,12 @@ def _probe_inputs(spec, ctrl, cols, n_sub, devices, exact=False) -> tuple:
     params = {k: padded(v).astype(dtype) for k, v in cols.items() if k in names}
     setup = setup_from_columns(params, ctrl)
     batch = (setup.gains(ctrl), setup.params, setup.scenario, setup.model)
-    cfg = resolved(spec, n_sub).config()._replace(record_every=1)
+    # the probes' own noise is off by construction (quiet), so their normals are not drawn at all
+    # (benchmarks/RESULTS.md, session 41); a channel with a non-zero column keeps its normals
+    from ..simulate import NOISE_SCALES
+
+    off = tuple(ch for ch, p in NOISE_SCALES.items() if np.all(params[p] == 0))
+    cfg = resolved(spec, n_sub).config()._replace(record_every=1, noiseless=off)
     return (ctrl, cfg, batch, padded(cols["sample_id"]).astype(np.int32),
             padded(cols["scenario_index"]).astype(np.int32), spec.seed, block)
 

@@ -163,6 +163,29 @@ class Spec:
         return SimConfig(duration=self.duration, rate=self.rate, substeps=n, precision=self.precision,
                          record_every=self.record_every, stribeck_exponent=exponent)
 
+    @property
+    def noiseless(self) -> tuple:
+        """The noise channels (``ehss_jax.simulate.NOISE_SCALES``) that the spec fixes at zero for
+        every row: scale not varied, and zero in the sensor preset or ``[params]``.
+
+        Decided from the spec's structure, never from a chunk's values, so that every row runs
+        the same program whatever the chunking (:func:`ehss_jax.experiments.variations.shared_columns`).
+        """
+        from ..simulate import NOISE_SCALES
+        from ..model.params import flatten
+        from .variations import base_setup
+
+        varied = {p for _, g in self.blocks for p, _, _ in g} | {p for p, _ in self.dists}
+        base = flatten(base_setup(self))
+        return tuple(ch for ch, p in NOISE_SCALES.items()
+                     if p not in varied and float(self.fixed.get(p, base[p])) == 0.0)
+
+    def sweep_config(self, controller: str | None = None):
+        """:meth:`config` with the :attr:`noiseless` channels compiled out: the program of the
+        rows the spec itself defines (sweep, table). Not for tune or worst, whose batches can
+        hold plants from outside the spec's structure (``tune.plants``) or a quantiser's noise model."""
+        return self.config(controller)._replace(noiseless=self.noiseless)
+
 
 def substeps_text(rec: dict) -> str:
     """A record's substep count (``substeps``), or each controller's where they differ

@@ -90,14 +90,14 @@ def compute_chunk(spec: Spec, chunk: Chunk, samples: np.ndarray, shared: set, de
     """
     cols, used, batch = _chunk_inputs(spec, chunk, samples, shared)
     n_real = chunk.stop - chunk.start
-    res = run_blocks(chunk.controller, spec.config(chunk.controller), batch,
+    res = run_blocks(chunk.controller, spec.sweep_config(chunk.controller), batch,
                      _pad(cols["sample_id"], spec.chunk_size).astype(np.int32),
                      _pad(cols["scenario_index"], spec.chunk_size).astype(np.int32), spec.seed, spec.block, devices)
     metrics = {k: v[:n_real] for k, v in res.metrics._asdict().items()}
     if spec.conditioning:
         # the same rows at one substep more: the same compiled program (the count is a runtime
         # value), with a persistent perturbation of the dynamics far below the accuracy certified
-        twin = run_blocks(chunk.controller, accuracy.resolved(spec, spec.substeps_for(chunk.controller) + 1).config()
+        twin = run_blocks(chunk.controller, accuracy.resolved(spec, spec.substeps_for(chunk.controller) + 1).sweep_config()
                           ._replace(record_every=0), batch,
                           _pad(cols["sample_id"], spec.chunk_size).astype(np.int32),
                           _pad(cols["scenario_index"], spec.chunk_size).astype(np.int32), spec.seed, spec.block,
@@ -142,7 +142,7 @@ def _compiling_ahead(spec: Spec, chunks, devices):
 
             def block_program(ctrl, c):
                 cols, _, batch = _chunk_inputs(run, c, samples, shared)
-                compile_ahead(ctrl, run.config(ctrl), batch,
+                compile_ahead(ctrl, run.sweep_config(ctrl), batch,
                               _pad(cols["sample_id"], spec.chunk_size).astype(np.int32),
                               _pad(cols["scenario_index"], spec.chunk_size).astype(np.int32), spec.seed,
                               spec.block, devices)

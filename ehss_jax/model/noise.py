@@ -53,20 +53,30 @@ def _normal(bits):
     return np.float32(np.sqrt(2.0)) * jax.lax.erf_inv(u)
 
 
-def normals4(key, k):
+def normals4(key, k, need=(True, True, True, True)):
     """Four float32 standard normals of sample k (int32 scalar) of the run with ``key``.
 
     Args:
         key: a ``jax.random`` key of the threefry implementation (the default).
         k: the sample counter.
+        need: which of the four are used (static); the others are 0.0 and cost nothing, and
+            a block neither of whose words is needed is not computed.
 
     Returns:
         a tuple of four float32 scalars. Not stacked into one array: under vmap a (batch, 4)
-        result is one fusion that recomputes all 20 rounds for each of its four columns.
+        result is one fusion that recomputes all 20 rounds for each of its four columns. XLA
+        fuses each word's normal apart from its sibling's even so, recomputing the block's 20
+        rounds for each (four chains per sample where two would do), so a word not drawn saves
+        a whole chain (benchmarks/RESULTS.md, session 41).
     """
     kd = jax.random.key_data(key)
     k0, k1 = kd[0], kd[1]
     c = jnp.asarray(k).astype(jnp.uint32)
-    a0, a1 = threefry2x32(k0, k1, c, np.uint32(0))
-    b0, b1 = threefry2x32(k0, k1, c, np.uint32(1))
-    return _normal(a0), _normal(a1), _normal(b0), _normal(b1)
+    out = [jnp.zeros((), jnp.float32)] * 4
+    for b in range(2):
+        if need[2 * b] or need[2 * b + 1]:
+            w = threefry2x32(k0, k1, c, np.uint32(b))
+            for i in range(2):
+                if need[2 * b + i]:
+                    out[2 * b + i] = _normal(w[i])
+    return tuple(out)

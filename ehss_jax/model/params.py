@@ -287,6 +287,12 @@ class SimConfig(NamedTuple):
             ``exp(-exp(lam log r))``). A run whose ``lam`` differs from it is flagged
             diverged with NaN metrics rather than silently simulated with the wrong curve.
             :func:`ehss_jax.simulate.specialise` sets it when every concrete ``lam`` is 2.
+        noiseless: noise channels known to be zero in every run ("position", "pressure",
+            "load": ``ehss_jax.simulate.NOISE_SCALES``), whose normals the loop then does not
+            draw (each costs a Threefry chain and an inverse error function per sample: the
+            noise was 20 % to 45 % of a closed loop's time, benchmarks/RESULTS.md, session 41).
+            The runs' values are unchanged: a zero scale times a normal is zero either way. A
+            run whose scale is not zero on such a channel is flagged diverged with NaN metrics.
     """
 
     duration: float = 8.0
@@ -296,6 +302,7 @@ class SimConfig(NamedTuple):
     precision: str = "float64"
     checkpoint_every: int = 0
     stribeck_exponent: float | None = None
+    noiseless: tuple = ()
 
     @property
     def n_steps(self) -> int:
