@@ -291,8 +291,10 @@ class SimConfig(NamedTuple):
             "load": ``ehss_jax.simulate.NOISE_SCALES``), whose normals the loop then does not
             draw (each costs a Threefry chain and an inverse error function per sample: the
             noise was 20 % to 45 % of a closed loop's time, benchmarks/RESULTS.md, session 41).
-            The runs' values are unchanged: a zero scale times a normal is zero either way. A
-            run whose scale is not zero on such a channel is flagged diverged with NaN metrics.
+            The runs' values are unchanged, a zero scale times a normal being zero either way,
+            up to the last bits a differently fused program can round otherwise (the Monte
+            Carlo's float32 rows were bit-identical; one float64 probe moved in its 11th digit).
+            A run whose scale is not zero on such a channel is flagged diverged with NaN metrics.
     """
 
     duration: float = 8.0
