@@ -72,11 +72,9 @@ def normals4(key, k, need=(True, True, True, True)):
     kd = jax.random.key_data(key)
     k0, k1 = kd[0], kd[1]
     c = jnp.asarray(k).astype(jnp.uint32)
-    out = [jnp.zeros((), jnp.float32)] * 4
+    # both blocks first, then the normals in order: with every word needed this traces the very
+    # program it always did (a reordered one rounded a tuning run's noise otherwise, and its path moved)
+    words = []
     for b in range(2):
-        if need[2 * b] or need[2 * b + 1]:
-            w = threefry2x32(k0, k1, c, np.uint32(b))
-            for i in range(2):
-                if need[2 * b + i]:
-                    out[2 * b + i] = _normal(w[i])
-    return tuple(out)
+        words += threefry2x32(k0, k1, c, np.uint32(b)) if need[2 * b] or need[2 * b + 1] else (None, None)
+    return tuple(_normal(w) if n else jnp.zeros((), jnp.float32) for w, n in zip(words, need))
