@@ -104,7 +104,7 @@ import jax
 import numpy as np
 
 from .._ahead import Ahead
-from ..simulate import TRAJ_FIELDS, run_blocks
+from ..simulate import NOISE_SCALES, TRAJ_FIELDS, run_blocks
 from .schema import RATIO_FIELD
 from .spec import needed_text
 from .variations import column_names, plant_samples, rows, setup_from_columns
@@ -323,8 +323,6 @@ def _probe_inputs(spec, ctrl, cols, n_sub, devices, exact=False) -> tuple:
     batch = (setup.gains(ctrl), setup.params, setup.scenario, setup.model)
     # the probes' own noise is off by construction (quiet), so their normals are not drawn at all
     # (benchmarks/RESULTS.md, session 41); a channel with a non-zero column keeps its normals
-    from ..simulate import NOISE_SCALES
-
     off = tuple(ch for ch, p in NOISE_SCALES.items() if np.all(params[p] == 0))
     cfg = resolved(spec, n_sub).config()._replace(record_every=1, noiseless=off)
     return (ctrl, cfg, batch, padded(cols["sample_id"]).astype(np.int32),

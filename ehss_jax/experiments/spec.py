@@ -151,12 +151,17 @@ class Spec:
     def substeps_by_controller(self) -> dict:
         return {c: self.substeps_for(c) for c in self.controllers}
 
+    @property
+    def _varied(self) -> set:
+        """Parameter paths some row of the spec varies (grid axes and distributions)."""
+        return {p for _, g in self.blocks for p, _, _ in g} | {p for p, _ in self.dists}
+
     def config(self, controller: str | None = None):
         """The runs' SimConfig (``controller``'s substep count; without one, :attr:`run_substeps`);
         the Stribeck exponent is compiled in when no row can differ from 2."""
         from ..model.params import FrictionParams, SimConfig
 
-        varied = {p for _, g in self.blocks for p, _, _ in g} | {p for p, _ in self.dists}
+        varied = self._varied
         lam = self.fixed.get("friction.lam", FrictionParams().lam)
         exponent = 2.0 if "friction.lam" not in varied and lam == 2.0 else None
         n = self.run_substeps if controller is None else self.substeps_for(controller)
@@ -175,7 +180,7 @@ class Spec:
         from ..model.params import flatten
         from .variations import base_setup
 
-        varied = {p for _, g in self.blocks for p, _, _ in g} | {p for p, _ in self.dists}
+        varied = self._varied
         base = flatten(base_setup(self))
         return tuple(ch for ch, p in NOISE_SCALES.items()
                      if p not in varied and float(self.fixed.get(p, base[p])) == 0.0)
