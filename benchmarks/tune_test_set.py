@@ -27,6 +27,9 @@ Usage:
 RUNS_DIR holds ``<seed>/<method>/gains.json``, as tune_seeds.py writes under
 results/tune_seeds/<tag>/. Without ``--substeps``, a spec with a fixed count uses it;
 with "auto", the largest count the runs used. Every design is then scored at one count.
+The spec's ``tune.starts`` are dropped before it is parsed: a scored design is its own gains, so
+the starts play no part, and a start file that only ``make robust-gains`` writes (as in
+sweeps/robust_wfc.toml) need not exist.
 """
 
 from __future__ import annotations
@@ -54,6 +57,17 @@ def bootstrap_mean_interval(d, n_boot: int = 20000, level: float = 0.95, seed: i
     return tuple(np.quantile(means, [(1 - level) / 2, (1 + level) / 2]))
 
 
+def _load(spec_path, gains_files=()):
+    """The tune spec without its ``tune.starts`` (module docstring), through the public parser."""
+    import tomllib
+
+    from ehss_jax.experiments.tune import load_tune
+
+    raw = tomllib.loads(Path(spec_path).read_text(encoding="utf-8"))
+    tune = {k: v for k, v in raw.get("tune", {}).items() if k != "starts"}
+    return load_tune(spec_path, overrides={"tune": tune}, gains_files=gains_files)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("spec")
@@ -69,7 +83,7 @@ def main(argv=None):
 
     import ehss_jax
     from ehss_jax.experiments import accuracy
-    from ehss_jax.experiments.tune import load_tune, run_tune, tune_overrides
+    from ehss_jax.experiments.tune import run_tune, tune_overrides
 
     ehss_jax.configure_cpu()
     ehss_jax.enable_x64()
@@ -80,7 +94,7 @@ def main(argv=None):
     seeds = [s for s in seeds if all((s, m) in designs for m in methods)]  # only seeds every method ran
     if not seeds:
         sys.exit(f"{runs}: no seed has gains.json for every one of {methods}")
-    base, _ = load_tune(args.spec)
+    base, _ = _load(args.spec)
     if args.substeps:
         substeps = args.substeps
     elif base.substeps != "auto":
@@ -94,7 +108,7 @@ def main(argv=None):
         for s in seeds:
             for m in methods:
                 d = designs[(s, m)]
-                spec, cfg = load_tune(args.spec, gains_files=(str(d / "gains.json"),))
+                spec, cfg = _load(args.spec, gains_files=(str(d / "gains.json"),))
                 gains = json.loads((d / "gains.json").read_text())[cfg.controller]
                 # the design's own gains, not a candidate start's or a [tune.init]'s
                 cfg = dataclasses.replace(tune_overrides(cfg, method="none", max_evals=1.0, budget_s=None),
