@@ -467,6 +467,75 @@ def test_deep_references_resolve_a_slowly_converging_probe_and_keep_a_chaotic_on
     assert "bsc: 1 um would take about 250 substeps by their convergence from 2 to 8" in line
 
 
+def _one_probe_check(monkeypatch, y):
+    """choose_substeps on STIFF with one probe whose position at k substeps is ``y(k)`` (the engine
+    replaced by it, as above), no held-out rows."""
+    def fake_run(spec, ctrl, cols, n, devices, exact=False):
+        ys = np.stack([y(n) for _ in np.asarray(cols["variation_id"])])
+        return ys, np.zeros(len(ys), bool), 1e3 * np.sqrt(np.mean(ys ** 2, axis=1))
+
+    cols = {"variation_id": np.arange(1)}
+    monkeypatch.setattr(accuracy, "probe_rows", lambda spec, worst=None: {"bsc": (cols, ["probe"])})
+    monkeypatch.setattr(accuracy, "holdout_rows", lambda spec, probes, n=None: {"bsc": {}})
+    monkeypatch.setattr(accuracy, "_run_full", fake_run)
+    return accuracy.choose_substeps(parse_spec(STIFF))
+
+
+def test_a_count_no_reference_could_judge_is_refused_where_its_rmse_is_grossly_off(monkeypatch):
+    """Below 12 substeps this synthetic probe is numerically unstable garbage, another 5 mm
+    wobble at every count (a plant far stiffer than the steps: ``ehss simulate --set
+    plant.beta=1e12`` at 1 to 8 substeps); from 12 on it converges at fourth order. At 1 substep
+    its 8 and 9 references are both garbage, so they judge nothing, and the check used to pass 1
+    substep on that (not certified, 5 mm off in RMSE). The deep pair converges, the RMSE at 1 is off
+    by far more than max(1 um, 1 %), so 1 is refused; 2 to 8 fail against their converged 8n
+    references, and 12 is within 0.5 um of 96."""
+    t = np.linspace(0.0, 1.0, 64)
+    base = 1e-3 * np.sin(t)
+
+    def y(k):
+        return base + (5e-3 * np.sin(7 * t + k) if k < 12 else 5e-7 * (12 / k) ** 4 * t)
+
+    rec = _one_probe_check(monkeypatch, y)
+    assert rec["substeps"] == 12 and rec["certified"]
+    assert rec["max_dev_um"]["bsc"] == pytest.approx(0.5 * (1 - 8 ** -4.0))
+    assert rec["n_ill_conditioned"]["bsc"] == rec["n_resolved"]["bsc"] == 0
+
+
+def test_a_count_no_reference_could_judge_stands_where_its_rmse_is_within_one_percent(monkeypatch):
+    """The rule above changes nothing where the deep pair finds the RMSE close: a slowly
+    converging probe (first order, 30 um / k on a 10 mm wave: its 8 and 9 references differ by
+    0.42 um, beyond the 0.25 um that would judge it) keeps 1 substep, not certified, as before."""
+    t = np.linspace(0.0, 1.0, 64)
+
+    def y(k):
+        return 1e-2 * np.sin(t) + 3e-5 / k * t
+
+    rms = [1e3 * np.sqrt(np.mean(y(k) ** 2)) for k in (1, 128)]
+    assert 1e3 * abs(rms[0] - rms[1]) < 0.01 * 1e3 * rms[1]  # within 1 % of the deep RMSE
+    assert 1e6 * 3e-5 * (1 / 8 - 1 / 9) > 0.25  # the 8n pair cannot judge it
+    rec = _one_probe_check(monkeypatch, y)
+    assert rec["substeps"] == 1 and not rec["certified"]
+    assert rec["n_resolved_beyond"]["bsc"] == 1
+    assert rec["max_dev_um"]["bsc"] == pytest.approx(1e6 * 3e-5 * (1 - 1 / 128))
+
+
+def test_auto_takes_the_steps_a_far_stiffer_plant_needs(capsys):
+    """The real case behind the rule: bulk modulus 1e12 Pa (oil is about 1.5e9) under the robust
+    PID. At 8 substeps the run is bounded garbage (the clipped chambers slam between the rails),
+    so the check's first references judged nothing; auto now takes a count whose RMSE is the
+    64-substep run's, certified."""
+    run = ["simulate", "--controller", "pid", "--set", "plant.beta=1e12", "--sensors", "clean",
+           "--precision", "float64", "--duration", "0.5", "--set", "scenario.settle=0.2"]
+    out = {}
+    for sub in ("auto", "8", "64"):
+        assert cli.main(run + ["--substeps", sub]) == 0
+        out[sub] = json.loads(capsys.readouterr().out)
+    assert abs(out["8"]["rmse_mm"] - out["64"]["rmse_mm"]) > 1.0, "8 substeps should be far off here"
+    auto = out["auto"]
+    assert auto["accuracy"]["certified"] and auto["substeps"] >= 12
+    assert abs(auto["rmse_mm"] - out["64"]["rmse_mm"]) <= max(1e-3, 0.01 * out["64"]["rmse_mm"])
+
+
 def test_the_count_estimate_measures_where_it_can_and_counts_the_probes_that_do_not_converge():
     """``_needed_from`` on deviations written here in closed form, against a 128-substep reference."""
     from ehss_jax.experiments.accuracy import _needed_from

@@ -70,6 +70,17 @@ What the check assumes, and how it guards against being fooled:
   did not resolve them.
 * **Divergence.** A probe that diverges at 8n is an unstable plant (reported, left
   out); one that diverges at n only fails the candidate.
+* **A count no reference judged.** Where every probe is left out at a count by that count's own
+  8n references (ill-conditioned or diverged there), passing it would rest on no evidence. The
+  references can themselves be numerically unstable: with a bulk modulus of 1e12 Pa, 1 to 8
+  substeps give bounded garbage (RMSE 21 to 24 mm against 0.157 at 32), so 8 and 9 disagree and
+  the check used to take 1 substep, not certified. Such a count is therefore passed only after the
+  float64 deep pair (below) has judged its probes: where one converges and its RMSE at n is off by
+  more than max(``tolerance_um``, ``GROSS_RTOL`` = 1 %) of the deep one's (the sweep's
+  conditioning rule), the count is refused, its exclusions are not carried on, and the next
+  count is tried. Within that, the count stands as before (a chattering loop's instants beyond
+  1 um, its RMSE within 1 %). No shipped spec's check passes a count this way: their records are
+  unchanged (benchmarks/RESULTS.md, session 43).
 
 * **Held-out design rows.** The probes decide the count; ``holdout_rows`` (128 unless the
   spec says otherwise) further design rows, none of them a probe, then test it, as a
@@ -118,6 +129,7 @@ N_WORST = 8
 HOLDOUT_CONFIDENCE = 0.95
 REF_MARGIN = 0.25  # a reference certifies a tolerance only when its own spread is within this share of it
 MIN_ORDER = 0.5  # below this observed order a probe is said not to converge at these counts
+GROSS_RTOL = 0.01  # a count no probe's references judged is refused where a deep-resolved RMSE is off by more
 DEEP_SUBSTEPS = 128  # the float64 pair (128 and 129 substeps) that re-judges the probes left out (docstring)
 
 # For the directed corners: the end of each parameter's range that makes the plant stiffer
@@ -490,6 +502,22 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
                 if log:
                     log(f"accuracy check: {ctrl} at {n} substeps, largest deviation from {REF_FACTOR * n}: "
                         f"{worst_dev[ctrl]:.3g} um (tolerance {tol:g} um)")
+                judged = ~div_ref & ~(spread > REF_MARGIN * tol)  # by this count's own references
+                if not judged.any() and n != per[ctrl][-1]:
+                    # no probe judged: the count would pass on no evidence. Where the 8n references
+                    # are themselves numerically unstable (a plant far stiffer than the count's
+                    # steps), that pass took RMSEs off by millimetres; ask the deep pair now
+                    gross = _gross_probes(spec, ctrl, probes[ctrl][0], run_at(ctrl, n), n, tol, devices)
+                    if gross.any():
+                        if log:
+                            log(f"accuracy check: {ctrl} at {n} substeps: no probe judged by the {REF_FACTOR * n}x "
+                                f"references, and {int(gross.sum())} converge elsewhere, with RMSEs off by more than "
+                                f"max({tol:g} um, {100 * GROSS_RTOL:g} %); trying the next count")
+                        if prev is None:  # this count's exclusions are not carried on (they judged nothing)
+                            report.pop(ctrl)
+                        else:
+                            report[ctrl] = prev
+                        continue
                 if not (use.any() and worst_dev[ctrl] > tol):
                     # the probes pass: the held-out design rows test the count (and, with
                     # holdout_share, must pass too, or the next count is tried)
@@ -712,8 +740,19 @@ def _deep_check(spec, ctrl, cols, y_n, rmse_n, n, tol, devices) -> dict:
         y_p, _, _ = _run_full(spec64, ctrl, cols, d + 1, devices, exact=True)
     spread = _max_dev_um(y_d, y_p)
     return {"substeps": d, "spread_um": spread, "dev_um": _max_dev_um(y_n, y_d), "y": y_d,
-            "rmse_diff_um": 1e3 * np.abs(np.asarray(rmse_n, np.float64) - rmse_d),
+            "rmse_diff_um": 1e3 * np.abs(np.asarray(rmse_n, np.float64) - rmse_d), "rmse_mm": rmse_d,
             "resolved": ~np.asarray(div_d, bool) & (spread <= REF_MARGIN * tol)}
+
+
+def _gross_probes(spec, ctrl, cols, run_n, n, tol, devices) -> np.ndarray:
+    """Probes whose RMSE at n is off from their float64 deep reference's by more than
+    max(``tol``, ``GROSS_RTOL`` of it), where that reference converges (:func:`_deep_check`).
+
+    Asked only of a count whose own 8n references judged no probe: the same max(1 um, 1 %) in
+    RMSE by which the sweep's conditioning flags a row (``sweep.conditioning_columns``)."""
+    y_n, _, rmse_n = run_n
+    deep = _deep_check(spec, ctrl, cols, y_n, rmse_n, n, tol, devices)
+    return deep["resolved"] & (deep["rmse_diff_um"] > np.maximum(tol, GROSS_RTOL * 1e3 * deep["rmse_mm"]))
 
 
 def _json_float(x) -> float | None:
