@@ -469,10 +469,11 @@ def test_deep_references_resolve_a_slowly_converging_probe_and_keep_a_chaotic_on
 
 def _one_probe_check(monkeypatch, y):
     """choose_substeps on STIFF with one probe whose position at k substeps is ``y(k)`` (the engine
-    replaced by it, as above), no held-out rows."""
+    replaced by it, as above; a non-finite one diverged), no held-out rows."""
     def fake_run(spec, ctrl, cols, n, devices, exact=False):
         ys = np.stack([y(n) for _ in np.asarray(cols["variation_id"])])
-        return ys, np.zeros(len(ys), bool), 1e3 * np.sqrt(np.mean(ys ** 2, axis=1))
+        div = ~np.all(np.isfinite(ys), axis=1)
+        return ys, div, np.where(div, np.nan, 1e3 * np.sqrt(np.mean(ys ** 2, axis=1)))
 
     cols = {"variation_id": np.arange(1)}
     monkeypatch.setattr(accuracy, "probe_rows", lambda spec, worst=None: {"bsc": (cols, ["probe"])})
@@ -481,19 +482,23 @@ def _one_probe_check(monkeypatch, y):
     return accuracy.choose_substeps(parse_spec(STIFF))
 
 
-def test_a_count_no_reference_could_judge_is_refused_where_its_rmse_is_grossly_off(monkeypatch):
+@pytest.mark.parametrize("garbage", ["wobble", "diverged"])
+def test_a_count_no_reference_could_judge_is_refused_where_its_rmse_is_grossly_off(monkeypatch, garbage):
     """Below 12 substeps this synthetic probe is numerically unstable garbage, another 5 mm
     wobble at every count (a plant far stiffer than the steps: ``ehss simulate --set
     plant.beta=1e12`` at 1 to 8 substeps); from 12 on it converges at fourth order. At 1 substep
     its 8 and 9 references are both garbage, so they judge nothing, and the check used to pass 1
     substep on that (not certified, 5 mm off in RMSE). The deep pair converges, the RMSE at 1 is off
     by far more than max(1 um, 1 %), so 1 is refused; 2 to 8 fail against their converged 8n
-    references, and 12 is within 0.5 um of 96."""
+    references, and 12 is within 0.5 um of 96. The same where the garbage diverges instead: at 1
+    the 8n references diverge too (an "unstable plant"), the deep pair does not."""
     t = np.linspace(0.0, 1.0, 64)
     base = 1e-3 * np.sin(t)
 
     def y(k):
-        return base + (5e-3 * np.sin(7 * t + k) if k < 12 else 5e-7 * (12 / k) ** 4 * t)
+        if k >= 12:
+            return base + 5e-7 * (12 / k) ** 4 * t
+        return base + 5e-3 * np.sin(7 * t + k) if garbage == "wobble" else np.full_like(t, np.nan)
 
     rec = _one_probe_check(monkeypatch, y)
     assert rec["substeps"] == 12 and rec["certified"]

@@ -78,9 +78,10 @@ What the check assumes, and how it guards against being fooled:
   float64 deep pair (below) has judged its probes: where one converges and its RMSE at n is off by
   more than max(``tolerance_um``, ``GROSS_RTOL`` = 1 %) of the deep one's (the sweep's
   conditioning rule), the count is refused, its exclusions are not carried on, and the next
-  count is tried. Within that, the count stands as before (a chattering loop's instants beyond
-  1 um, its RMSE within 1 %). No shipped spec's check passes a count this way: their records are
-  unchanged (benchmarks/RESULTS.md, session 43).
+  count is tried; so is one where the run at n diverges while the deep pair converges. Within
+  that, the count stands as before (a chattering loop's instants beyond 1 um, its RMSE within
+  1 %). The shipped specs' check records are unchanged by the rule (benchmarks/RESULTS.md,
+  session 43).
 
 * **Held-out design rows.** The probes decide the count; ``holdout_rows`` (128 unless the
   spec says otherwise) further design rows, none of them a probe, then test it, as a
@@ -752,7 +753,9 @@ def _gross_probes(spec, ctrl, cols, run_n, n, tol, devices) -> np.ndarray:
     RMSE by which the sweep's conditioning flags a row (``sweep.conditioning_columns``)."""
     y_n, _, rmse_n = run_n
     deep = _deep_check(spec, ctrl, cols, y_n, rmse_n, n, tol, devices)
-    return deep["resolved"] & (deep["rmse_diff_um"] > np.maximum(tol, GROSS_RTOL * 1e3 * deep["rmse_mm"]))
+    off = deep["rmse_diff_um"]
+    # a run that diverges at n, where the deep pair converges, is off by more than any share
+    return deep["resolved"] & (~np.isfinite(off) | (off > np.maximum(tol, GROSS_RTOL * 1e3 * deep["rmse_mm"])))
 
 
 def _json_float(x) -> float | None:
