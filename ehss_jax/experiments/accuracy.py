@@ -511,9 +511,10 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
                     gross = _gross_probes(spec, ctrl, probes[ctrl][0], run_at(ctrl, n), n, tol, devices)
                     if gross.any():
                         if log:
-                            log(f"accuracy check: {ctrl} at {n} substeps: no probe judged by the {REF_FACTOR * n}x "
-                                f"references, and {int(gross.sum())} converge elsewhere, with RMSEs off by more than "
-                                f"max({tol:g} um, {100 * GROSS_RTOL:g} %); trying the next count")
+                            log(f"accuracy check: {ctrl} at {n} substeps: no probe judged by the "
+                                f"{REF_FACTOR * n}x references, and {int(gross.sum())} converge at the float64 "
+                                f"deep references with RMSEs here off by more than max({tol:g} um, "
+                                f"{100 * GROSS_RTOL:g} %) of theirs; trying the next count")
                         if prev is None:  # this count's exclusions are not carried on (they judged nothing)
                             report.pop(ctrl)
                         else:
