@@ -489,21 +489,21 @@ def choose_substeps(spec, tolerance_um: float | None = None, worst: dict | None 
                 y_pert, _ = y_at(ctrl, REF_FACTOR * n + 1)
                 spread = _max_dev_um(y_ref, y_pert)
                 dev = _max_dev_um(y_n, y_ref)
+                judged = ~div_ref & ~(spread > REF_MARGIN * tol)  # by this count's own references
                 prev = report.get(ctrl)
                 unstable = div_ref | (prev["unstable"] if prev else False)
-                ill = ~unstable & ((spread > REF_MARGIN * tol) | (prev["ill"] if prev else False))
+                ill = ~unstable & (~judged | (prev["ill"] if prev else False))
                 use = ~unstable & ~ill
                 excluded[ctrl] = ~use
                 worst_dev[ctrl] = float(dev[use].max()) if use.any() else 0.0
                 # left out at a smaller count, yet with references that agree at this one: the sticky
                 # exclusion (module docstring) keeps them out, and they are reported, not judged
-                later = ill & ~(spread > REF_MARGIN * tol) & ~div_ref & (dev > tol)
+                later = ill & judged & (dev > tol)
                 report[ctrl] = {"dev_um": dev, "spread_um": spread, "unstable": unstable, "ill": ill, "later": later}
                 chosen[ctrl] = n
                 if log:
                     log(f"accuracy check: {ctrl} at {n} substeps, largest deviation from {REF_FACTOR * n}: "
                         f"{worst_dev[ctrl]:.3g} um (tolerance {tol:g} um)")
-                judged = ~div_ref & ~(spread > REF_MARGIN * tol)  # by this count's own references
                 if not judged.any() and n != per[ctrl][-1]:
                     # no probe judged: the count would pass on no evidence. Where the 8n references
                     # are themselves numerically unstable (a plant far stiffer than the count's

@@ -155,7 +155,8 @@ def _compiling_ahead(spec: Spec, chunks, devices):
 
 
 CONDITION_COLUMNS = ("rmse_spread_mm", "ill_conditioned")
-CONDITION_ATOL_MM, CONDITION_RTOL = 1e-3, 0.01
+# the 1 % is the accuracy check's too: it refuses a count no reference judged by the same share
+CONDITION_ATOL_MM, CONDITION_RTOL = 1e-3, accuracy.GROSS_RTOL
 
 
 def conditioning_columns(metrics: dict, twin: dict) -> dict:
