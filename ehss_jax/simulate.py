@@ -47,6 +47,17 @@ ENGINE_REVISION = 2
 NOISE_SCALES = {"position": "sensors.pos_noise", "pressure": "sensors.p_noise", "load": "load.rand_std"}
 _NORMAL_CHANNELS = ("position", "pressure", "pressure", "load")
 
+# XLA's CPU loops over a block's rows step by two 512-bit vectors (32 float32 or 16 float64
+# rows) and run what is left over one row at a time, each row as dear as a whole step: a block
+# of 14 float64 rows ran 2.5x slower than one of 16 (benchmarks/RESULTS.md, session 44).
+VECTOR_BYTES = 128
+
+
+def vector_rows(dtype) -> int:
+    """The rows per block that XLA's CPU loops run with no row-at-a-time remainder, for ``dtype``."""
+    return VECTOR_BYTES // np.dtype(dtype).itemsize
+
+
 TRAJ_FIELDS = ("t", "x1d", "y", "e", "u", "u_applied", "v", "P1", "P2", "z", "xv", "x2_meas")
 
 

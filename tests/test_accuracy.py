@@ -597,7 +597,9 @@ def test_the_deep_programs_are_compiled_ahead_once_each_for_the_rows_the_check_r
     assert all(rec["n_resolved"][c] + rec["n_ill_conditioned"][c] > 0 for c in spec.controllers)
     made = {k: _retarget.STATS[k] - before[k] for k in before}
     assert made["compiled"] + made["from_cache"] == 4  # two probe programs, two deep ones
-    assert made["loaded"] == 4 * (len(jax.local_devices()) - 1) and made["load_failed"] == 0
+    # loaded, never compiled again, onto every other device a program's blocks reach (a deep set that
+    # fits one block of whole vector steps runs on one device)
+    assert made["loaded"] <= 4 * (len(jax.local_devices()) - 1) and made["load_failed"] == 0
     if usable_cores() >= 2:
         assert ("ehss-deep-ahead", "float64") in threads
     else:
@@ -607,3 +609,32 @@ def test_the_deep_programs_are_compiled_ahead_once_each_for_the_rows_the_check_r
     rec2 = accuracy.choose_substeps(spec)
     rec.pop("seconds"), rec2.pop("seconds")
     assert rec2 == rec
+
+
+def test_the_deep_references_run_in_whole_vector_steps_and_their_rows_do_not_depend_on_it():
+    """The float64 deep pair's blocks are rounded up to whole vector steps of XLA's CPU loops (a
+    remainder runs row by row: 14 float64 rows per device took 2.5x as long as 16). Padding rows
+    must not move a row: the same rows in blocks of exactly their count per device give the same
+    bits."""
+    from ehss_jax.simulate import run_blocks, vector_rows
+
+    text = (open("sweeps/monte_carlo.toml").read()
+            .replace("duration = 5.0", "duration = 0.3").replace("settle = 1.0", "settle = 0.2")
+            .replace("n = 10240", "n = 16").replace("chunk_size = 10240", "chunk_size = 16")
+            .replace("block = 2560", "block = 16"))
+    spec64 = accuracy._float64(parse_spec(text))
+    cols = {k: np.asarray(v)[:14] for k, v in accuracy.probe_rows(spec64)["pid"][0].items()}
+    devices = jax.local_devices()[:2]
+    with jax.enable_x64(True):
+        inputs = accuracy._probe_inputs(spec64, "pid", cols, 16, devices, exact=True)
+        block = inputs[-1]
+        assert block % vector_rows(np.float64) == 0 and block >= -(-14 // len(devices))
+        y, div, rmse = accuracy._run_full(spec64, "pid", cols, 16, devices, exact=True)
+        # the same rows, unpadded: blocks of exactly 14 / devices rows
+        ctrl, cfg, batch, sids, scen, seed, _ = inputs
+        per = 14 // len(devices)
+        cut = jax.tree_util.tree_map(lambda a: np.asarray(a)[:14] if np.ndim(a) else a, (batch, sids, scen))
+        res = run_blocks(ctrl, cfg, *cut, seed, per, devices)
+    assert y.shape == (14, 300) and not div.any()
+    np.testing.assert_array_equal(y, np.asarray(res.trajectory[:, :, TRAJ_FIELDS.index("y")], np.float64))
+    np.testing.assert_array_equal(rmse, np.asarray(res.metrics.rmse_mm, np.float64))

@@ -116,7 +116,7 @@ import jax
 import numpy as np
 
 from .._ahead import Ahead
-from ..simulate import NOISE_SCALES, TRAJ_FIELDS, run_blocks
+from ..simulate import NOISE_SCALES, TRAJ_FIELDS, run_blocks, vector_rows
 from .schema import RATIO_FIELD
 from .spec import needed_text
 from .variations import column_names, plant_samples, rows, setup_from_columns
@@ -310,8 +310,9 @@ def worst_rows(out_dir, spec, k: int = N_WORST) -> dict | None:
 def _run_full(spec, ctrl, cols, n_sub, devices, exact=False):
     """(y trajectories, diverged, RMSE [mm]) of probe rows at n_sub substeps.
 
-    ``exact``: blocks of exactly the rows per device (up to ``PROBE_BLOCK``), for a program
-    compiled once anyway, rather than the power of two that other calls share."""
+    ``exact``: blocks of the rows per device rounded up to whole vector steps
+    (:func:`simulate.vector_rows`, up to ``PROBE_BLOCK``), for a program compiled once anyway,
+    rather than the power of two that other calls share."""
     n = len(cols["variation_id"])
     res = run_blocks(*_probe_inputs(spec, ctrl, cols, n_sub, devices, exact), devices)
     y = np.asarray(res.trajectory[:n, :, _Y], dtype=np.float64)
@@ -323,7 +324,11 @@ def _probe_inputs(spec, ctrl, cols, n_sub, devices, exact=False) -> tuple:
     dtype = np.float64 if spec.precision == "float64" else np.float32
     n = len(cols["variation_id"])
     per_device = -(-n // len(devices or jax.local_devices()))
-    block = min(PROBE_BLOCK, per_device if exact else 1 << max(0, per_device - 1).bit_length())  # 5 table rows: 8, not 32
+    if exact:  # 14 float64 rows per device ran 2.5x slower than 16 (a remainder run row by row)
+        q = vector_rows(dtype)
+        block = min(PROBE_BLOCK, -(-per_device // q) * q)
+    else:
+        block = min(PROBE_BLOCK, 1 << max(0, per_device - 1).bit_length())  # 5 table rows: 8, not 32
     pad = (-n) % block
 
     def padded(a):
