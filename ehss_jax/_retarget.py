@@ -76,11 +76,13 @@ def _load_onto(donor, device):
     return jax.stages.Compiled(unloaded.load(), [], in_tree.unflatten(args_info_flat), out_tree, no_kwargs=no_kwargs)
 
 
-def executable(jitted, static: tuple, args: tuple, device):
+def executable(jitted, static: tuple, args: tuple, device, compiler_options: tuple = ()):
     """The compiled ``jitted(*static, *args)`` for ``args`` placed on ``device`` (cached).
 
     ``static`` are the jitted function's static arguments (hashable), ``args`` its dynamic
     ones, already on ``device``. The first device compiles; the others load its executable.
+    ``compiler_options``: ``(name, value)`` pairs of XLA debug options for this program's
+    compile (``jax.stages.Lowered.compile``'s ``compiler_options``); part of the cache key.
 
     Thread-safe: a thread that asks for an executable another thread is compiling waits for
     it (:func:`compile_ahead` compiles programs on a helper thread while the caller works).
@@ -89,7 +91,7 @@ def executable(jitted, static: tuple, args: tuple, device):
         if not _listening[0]:  # on first use, not at import: importing the package changes nothing
             jax.monitoring.register_event_listener(_on_event)
             _listening[0] = True
-    sig = (id(jitted), static, _signature(args))
+    sig = (id(jitted), static, _signature(args), tuple(compiler_options))
     key = (sig, device.id)
     while True:
         with _LOCK:
@@ -113,7 +115,7 @@ def executable(jitted, static: tuple, args: tuple, device):
                 ex = None
         if ex is None:
             hits = getattr(_HITS, "n", 0)
-            ex = jitted.lower(*static, *args).compile()
+            ex = jitted.lower(*static, *args).compile(compiler_options=dict(compiler_options) or None)
             fresh = getattr(_HITS, "n", 0) == hits
             how = "compiled" if fresh else "from_cache"
         with _LOCK:

@@ -357,7 +357,8 @@ def block_program(controller, config, batch, sample_ids, scenario_ids, seed):
                           np.int32(config.substeps))
 
 
-def run_blocks(controller, config, batch, sample_ids, scenario_ids, seed, block, devices=None) -> Result:
+def run_blocks(controller, config, batch, sample_ids, scenario_ids, seed, block, devices=None,
+               compiler_options: tuple = ()) -> Result:
     """:func:`evaluate` on a host-side batch of rows, block by block on the local devices (numpy out).
 
     Args:
@@ -370,6 +371,9 @@ def run_blocks(controller, config, batch, sample_ids, scenario_ids, seed, block,
         seed: the noise seed.
         block: rows per block program.
         devices: where the blocks go (default: every local device).
+        compiler_options: ``(name, value)`` pairs of XLA options for the block program's
+            compile (:func:`_retarget.executable`); a program compiled with other options is
+            another program, whose rows may round differently.
 
     Blocks go round-robin to the devices; dispatch is asynchronous, so the devices compute
     concurrently while this loop places the next blocks. The block program is compiled once
@@ -377,7 +381,7 @@ def run_blocks(controller, config, batch, sample_ids, scenario_ids, seed, block,
     """
     devices = jax.local_devices() if devices is None else devices
     static, blocks = _blocks(controller, config, batch, sample_ids, scenario_ids, seed, block, devices)
-    outs = [_retarget.executable(_block_program, static, args, dev)(*args) for args, dev in blocks]
+    outs = [_retarget.executable(_block_program, static, args, dev, compiler_options)(*args) for args, dev in blocks]
     return jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *outs)
 
 
@@ -402,7 +406,8 @@ def _blocks(controller, config, batch, sample_ids, scenario_ids, seed, block, de
     return static, out
 
 
-def compile_ahead(controller, config, batch, sample_ids, scenario_ids, seed, block, devices=None) -> None:
+def compile_ahead(controller, config, batch, sample_ids, scenario_ids, seed, block, devices=None,
+                  compiler_options: tuple = ()) -> None:
     """Compile the block program that :func:`run_blocks` with these arguments will run, now.
 
     For a helper thread: XLA compiles a program on about one core, so a caller that compiles
@@ -412,7 +417,7 @@ def compile_ahead(controller, config, batch, sample_ids, scenario_ids, seed, blo
     devices = jax.local_devices() if devices is None else devices
     static, ((args, dev),) = _blocks(controller, config, batch, sample_ids, scenario_ids, seed, block, devices,
                                      first_only=True)
-    _retarget.executable(_block_program, static, args, dev)
+    _retarget.executable(_block_program, static, args, dev, compiler_options)
 
 
 @functools.partial(jax.jit, static_argnames=("controller", "config"))

@@ -634,7 +634,28 @@ def test_the_deep_references_run_in_whole_vector_steps_and_their_rows_do_not_dep
         ctrl, cfg, batch, sids, scen, seed, _ = inputs
         per = 14 // len(devices)
         cut = jax.tree_util.tree_map(lambda a: np.asarray(a)[:14] if np.ndim(a) else a, (batch, sids, scen))
-        res = run_blocks(ctrl, cfg, *cut, seed, per, devices)
+        res = run_blocks(ctrl, cfg, *cut, seed, per, devices, accuracy.PROBE_COMPILE)
     assert y.shape == (14, 300) and not div.any()
     np.testing.assert_array_equal(y, np.asarray(res.trajectory[:, :, TRAJ_FIELDS.index("y")], np.float64))
     np.testing.assert_array_equal(rmse, np.asarray(res.metrics.rmse_mm, np.float64))
+
+
+def test_the_check_compiles_its_programs_at_level_1_and_the_sweep_its_rows_at_xla_defaults(tmp_path, monkeypatch):
+    """The check's short-lived programs compile at XLA's backend optimisation level 1 (a third
+    sooner); the rows a dataset stores come from the block program at XLA's defaults, so that a
+    dataset's rows do not depend on whether a check ran before them."""
+    from ehss_jax.experiments import sweep as sweep_mod
+
+    seen = {"sweep": [], "check": []}
+
+    def spy(where, real):
+        def run(*a, **k):
+            seen[where].append(tuple(a[8] if len(a) > 8 else k.get("compiler_options", ())))
+            return real(*a, **k)
+        return run
+
+    monkeypatch.setattr(sweep_mod, "run_blocks", spy("sweep", sweep_mod.run_blocks))
+    monkeypatch.setattr(accuracy, "run_blocks", spy("check", accuracy.run_blocks))
+    run_sweep(parse_spec(BOX), tmp_path / "auto", quiet=True)
+    assert seen["check"] and set(seen["check"]) == {accuracy.PROBE_COMPILE}
+    assert seen["sweep"] and set(seen["sweep"]) == {()}

@@ -131,6 +131,11 @@ HOLDOUT_CONFIDENCE = 0.95
 REF_MARGIN = 0.25  # a reference certifies a tolerance only when its own spread is within this share of it
 MIN_ORDER = 0.5  # below this observed order a probe is said not to converge at these counts
 GROSS_RTOL = 0.01  # a count no probe's references judged is refused where a deep-resolved RMSE is off by more
+# The check's own programs (probes, held-out rows, deep pairs) run for a few seconds each and
+# compile for as long: XLA's backend at optimisation level 1 compiles them about a third sooner
+# (benchmarks/RESULTS.md, session 44). Their results are only compared with each other, never
+# stored as a dataset's rows (the sweep's block programs keep XLA's default level).
+PROBE_COMPILE = (("xla_backend_optimization_level", 1),)
 DEEP_SUBSTEPS = 128  # the float64 pair (128 and 129 substeps) that re-judges the probes left out (docstring)
 
 # For the directed corners: the end of each parameter's range that makes the plant stiffer
@@ -314,7 +319,7 @@ def _run_full(spec, ctrl, cols, n_sub, devices, exact=False):
     (:func:`simulate.vector_rows`, up to ``PROBE_BLOCK``), for a program compiled once anyway,
     rather than the power of two that other calls share."""
     n = len(cols["variation_id"])
-    res = run_blocks(*_probe_inputs(spec, ctrl, cols, n_sub, devices, exact), devices)
+    res = run_blocks(*_probe_inputs(spec, ctrl, cols, n_sub, devices, exact), devices, PROBE_COMPILE)
     y = np.asarray(res.trajectory[:n, :, _Y], dtype=np.float64)
     return y, np.asarray(res.metrics.diverged[:n]), np.asarray(res.metrics.rmse_mm[:n], dtype=np.float64)
 
@@ -358,7 +363,7 @@ def compile_probes_ahead(spec, controllers, worst: dict | None = None, devices=N
     for ctrl in controllers:
         if stop is not None and stop.is_set():
             return
-        compile_ahead(*_probe_inputs(spec, ctrl, probes[ctrl][0], 1, devices), devices)
+        compile_ahead(*_probe_inputs(spec, ctrl, probes[ctrl][0], 1, devices), devices, PROBE_COMPILE)
 
 
 def _max_dev_um(a, b):
@@ -725,7 +730,8 @@ def _compile_deep(spec, ctrl, cols, n, devices) -> None:
     from ..simulate import compile_ahead
 
     with jax.enable_x64(True):
-        compile_ahead(*_probe_inputs(_float64(spec), ctrl, cols, _deep_count(n), devices, exact=True), devices)
+        compile_ahead(*_probe_inputs(_float64(spec), ctrl, cols, _deep_count(n), devices, exact=True), devices,
+                      PROBE_COMPILE)
 
 
 def _deep_check(spec, ctrl, cols, y_n, rmse_n, n, tol, devices) -> dict:
