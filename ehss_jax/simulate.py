@@ -169,7 +169,13 @@ def simulate(controller: str, gains, params: Params, scenario: Scenario, key, co
     acc0 = met.init(dtype)
 
     def body(carry, k):
-        x, cs, aux, acc, noise32 = carry
+        # Each state component crosses the loop as its own value and is stacked only here, where
+        # the laws take arrays: under vmap a carried (rows, 6) array is row-major, so every fusion
+        # that reads one component reads it with a stride across the rows, and the (rows, 6) aux
+        # array's divergence flag is read by most of them. Carried apart, every component is one
+        # contiguous (rows,) array: the same bits, w/FC's sweep block 1.4x faster, PID's 1.2x
+        # (benchmarks/RESULTS.md, session 44).
+        (x, cs, aux, acc), noise32 = (jnp.stack(c) for c in carry[:4]), carry[4]
         diverged = aux[_DIV] > 0.5
         t = k.astype(dtype) * T
         # Drawn in float32 whatever the precision, so float32 and float64 runs see the same noise.
@@ -208,9 +214,9 @@ def simulate(controller: str, gains, params: Params, scenario: Scenario, key, co
         rec = None
         if config.record_every:
             rec = jnp.stack([t, ref[0], x[0], e, u, us, x[1], x[2], x[3], x[4], x[5], meas[1]])
-        return (x_next, cs_next, aux_next, acc, noise32_next), rec
+        return (*(_apart(a) for a in (x_next, cs_next, aux_next, acc)), noise32_next), rec
 
-    carry0 = ((x0, cs0, aux0, acc0, noise_mod.normals4(key, 0, need)), jnp.int32(0))
+    carry0 = ((*(_apart(a) for a in (x0, cs0, aux0, acc0)), noise_mod.normals4(key, 0, need)), jnp.int32(0))
 
     # The sample counter is carried rather than scanned over, so nothing in the program grows
     # with the horizon when no trajectory is recorded (an arange of n_steps would).
@@ -254,8 +260,13 @@ def simulate(controller: str, gains, params: Params, scenario: Scenario, key, co
     else:
         carry, traj = jax.lax.scan(step, carry0, None, length=n_steps)
     carry = carry[0]
-    _, _, aux, acc, _ = carry
+    aux, acc = jnp.stack(carry[2]), jnp.stack(carry[3])
     return Result(met.finalize(acc, aux[_DIV] > 0.5, aux[_TDIV], estimates=ctrl.at_bound is not None), traj)
+
+
+def _apart(a):
+    """A 1-d array as the tuple of its entries (the loop's carried form; see ``simulate``'s body)."""
+    return tuple(a[i] for i in range(a.shape[0]))
 
 
 def specialise(config: SimConfig, params: Params) -> SimConfig:
