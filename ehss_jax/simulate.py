@@ -173,8 +173,8 @@ def simulate(controller: str, gains, params: Params, scenario: Scenario, key, co
         # the laws take arrays: under vmap a carried (rows, 6) array is row-major, so every fusion
         # that reads one component reads it with a stride across the rows, and the (rows, 6) aux
         # array's divergence flag is read by most of them. Carried apart, every component is one
-        # contiguous (rows,) array: the same bits, w/FC's sweep block 1.4x faster, PID's 1.2x
-        # (benchmarks/RESULTS.md, session 44).
+        # contiguous (rows,) array: the same bits, and the Monte Carlo's 2560-row blocks ran 1.3x
+        # (PID), 1.2x (BSC) and 1.1x (w/FC) faster (benchmarks/RESULTS.md, session 44).
         (x, cs, aux, acc), noise32 = (jnp.stack(c) for c in carry[:4]), carry[4]
         diverged = aux[_DIV] > 0.5
         t = k.astype(dtype) * T

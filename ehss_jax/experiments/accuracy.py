@@ -132,7 +132,7 @@ REF_MARGIN = 0.25  # a reference certifies a tolerance only when its own spread 
 MIN_ORDER = 0.5  # below this observed order a probe is said not to converge at these counts
 GROSS_RTOL = 0.01  # a count no probe's references judged is refused where a deep-resolved RMSE is off by more
 # The check's own programs (probes, held-out rows, deep pairs) run for a few seconds each and
-# compile for as long: XLA's backend at optimisation level 1 compiles them about a third sooner
+# compile for as long: XLA's backend at optimisation level 1 compiles them about 30 % sooner
 # (benchmarks/RESULTS.md, session 44). Their results are only compared with each other, never
 # stored as a dataset's rows (the sweep's block programs keep XLA's default level).
 PROBE_COMPILE = (("xla_backend_optimization_level", 1),)
