@@ -329,7 +329,7 @@ def _probe_inputs(spec, ctrl, cols, n_sub, devices, exact=False) -> tuple:
     dtype = np.float64 if spec.precision == "float64" else np.float32
     n = len(cols["variation_id"])
     per_device = -(-n // len(devices or jax.local_devices()))
-    if exact:  # 14 float64 rows per device ran 2.5x slower than 16 (a remainder run row by row)
+    if exact:  # whole vector steps: a remainder runs row by row (simulate.vector_rows)
         q = vector_rows(dtype)
         block = min(PROBE_BLOCK, -(-per_device // q) * q)
     else:
