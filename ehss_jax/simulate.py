@@ -369,7 +369,7 @@ def block_program(controller, config, batch, sample_ids, scenario_ids, seed):
 
 
 def run_blocks(controller, config, batch, sample_ids, scenario_ids, seed, block, devices=None,
-               compiler_options: tuple = ()) -> Result:
+               compiler_options: tuple = (), uniform=None) -> Result:
     """:func:`evaluate` on a host-side batch of rows, block by block on the local devices (numpy out).
 
     Args:
@@ -385,18 +385,26 @@ def run_blocks(controller, config, batch, sample_ids, scenario_ids, seed, block,
         compiler_options: ``(name, value)`` pairs of XLA options for the block program's
             compile (:func:`_retarget.executable`); a program compiled with other options is
             another program, whose rows may round differently.
+        uniform: None, or a pytree of bools shaped like ``batch``: a True leaf is a column
+            that holds one value within every block, and each block gets that value as a 0-d
+            array. A value shared by a block's rows is then computed once per sample rather than
+            once per row (the scenario's reference: 10 to 40 % of a block's time). The caller
+            decides it from the rows' structure; a column that is not constant within a block
+            is refused (``ValueError``).
 
     Blocks go round-robin to the devices; dispatch is asynchronous, so the devices compute
     concurrently while this loop places the next blocks. The block program is compiled once
     (for the first device) and loaded onto the others (:mod:`ehss_jax._retarget`).
     """
     devices = jax.local_devices() if devices is None else devices
-    static, blocks = _blocks(controller, config, batch, sample_ids, scenario_ids, seed, block, devices)
+    static, blocks = _blocks(controller, config, batch, sample_ids, scenario_ids, seed, block, devices,
+                             uniform=uniform)
     outs = [_retarget.executable(_block_program, static, args, dev, compiler_options)(*args) for args, dev in blocks]
     return jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *outs)
 
 
-def _blocks(controller, config, batch, sample_ids, scenario_ids, seed, block, devices, first_only=False):
+def _blocks(controller, config, batch, sample_ids, scenario_ids, seed, block, devices, first_only=False,
+            uniform=None):
     """The block program's static arguments and, per block, its placed arguments and device."""
     placements = [jax.sharding.SingleDeviceSharding(d) for d in devices]
     # Cast on the host, as simulate's own cast would (numpy and XLA both round to nearest
@@ -404,21 +412,33 @@ def _blocks(controller, config, batch, sample_ids, scenario_ids, seed, block, de
     # convert fusion per leaf (w/FC: 45 of its 225 fusions, 8 % of its compile time).
     dtype = dtype_of(config)
     batch = jax.tree_util.tree_map(lambda x: np.asarray(x, dtype), batch)
-    host = (batch, sample_ids, scenario_ids)
     n = len(sample_ids)
     if n % block:
         raise ValueError(f"rows ({n}) must be a multiple of block ({block})")
     static = (controller, config._replace(substeps=None))
+    if uniform is None:
+        uniform = jax.tree_util.tree_map(lambda _: False, batch)
+
+    def rows_of(x, u, b0):
+        if not x.ndim:
+            return x
+        if u:
+            if not np.array_equal(x[b0:b0 + block], np.broadcast_to(x[b0], (block,)), equal_nan=True):
+                raise ValueError(f"a column passed as uniform varies within the block of rows [{b0}, {b0 + block})")
+            return x[b0]
+        return x[b0:b0 + block]
+
     out = []
     for j, b0 in enumerate(range(0, block if first_only else n, block)):
-        part = jax.tree_util.tree_map(lambda x: x[b0:b0 + block] if x.ndim else x, host)
+        part = (jax.tree_util.tree_map(lambda x, u: rows_of(x, u, b0), batch, uniform), sample_ids[b0:b0 + block],
+                scenario_ids[b0:b0 + block])
         args = (*jax.device_put(part, placements[j % len(placements)]), seed, np.int32(config.substeps))
         out.append((args, devices[j % len(devices)]))
     return static, out
 
 
 def compile_ahead(controller, config, batch, sample_ids, scenario_ids, seed, block, devices=None,
-                  compiler_options: tuple = ()) -> None:
+                  compiler_options: tuple = (), uniform=None) -> None:
     """Compile the block program that :func:`run_blocks` with these arguments will run, now.
 
     For a helper thread: XLA compiles a program on about one core, so a caller that compiles
@@ -427,7 +447,7 @@ def compile_ahead(controller, config, batch, sample_ids, scenario_ids, seed, blo
     ``config.substeps`` may be any count (it is a runtime value of the program)."""
     devices = jax.local_devices() if devices is None else devices
     static, ((args, dev),) = _blocks(controller, config, batch, sample_ids, scenario_ids, seed, block, devices,
-                                     first_only=True)
+                                     first_only=True, uniform=uniform)
     _retarget.executable(_block_program, static, args, dev, compiler_options)
 
 

@@ -188,6 +188,39 @@ def test_same_values_whatever_the_chunk_size(tmp_path, reference):
     assert_same_rows(load(tmp_path / "c10"), ref)
 
 
+def test_the_listed_scenarios_reach_each_block_as_one_value_with_the_rows_unchanged():
+    """Where no block spans two scenarios, the sweep passes the scenario's fields as one value per
+    block; the rows are those of the same blocks run with every field a column per row."""
+    from ehss_jax.experiments import sweep as S
+    from ehss_jax.experiments.variations import block_shared_columns, plant_samples, shared_columns
+    from ehss_jax.simulate import run_blocks
+
+    spec = parse_spec(SPEC.format(chunk=8))  # 12 plants per scenario, blocks of 2
+    assert "scenario.amp" in block_shared_columns(spec)
+    assert "scenario.freq" in shared_columns(spec)  # both scenarios at 0.5 Hz: one value for all rows
+    assert not any(c.startswith(("plant.", "friction.")) for c in block_shared_columns(spec))
+    # a block of 8 rows would straddle the two scenarios (rows 8..15 hold plants 8..11 of each)
+    assert block_shared_columns(parse_spec(SPEC.format(chunk=8).replace("block = 2", "block = 8"))) == set()
+    varied = parse_spec(SPEC.format(chunk=8) + '[params.scenario]\nfreq = { dist = "uniform", low = 0.2, high = 0.5 }\n')
+    assert "scenario.freq" not in block_shared_columns(varied) and "scenario.amp" in block_shared_columns(varied)
+
+    samples, shared = plant_samples(spec), shared_columns(spec)
+    chunk = S.plan_chunks(spec, spec.chunk_size)[1]  # rows 8..15: the second scenario begins at 12
+    cols, _, batch, uniform = S._chunk_inputs(spec, chunk, samples, shared)
+    assert uniform[2].amp and not uniform[1].plant.m
+    ids = (cols["sample_id"].astype(np.int32), cols["scenario_index"].astype(np.int32))
+    assert ids[1].tolist() == [0, 0, 0, 0, 1, 1, 1, 1]
+    cfg = spec.sweep_config("pid")
+    per_block = run_blocks("pid", cfg, batch, *ids, spec.seed, spec.block, uniform=uniform).metrics
+    per_row = run_blocks("pid", cfg, batch, *ids, spec.seed, spec.block).metrics
+    for a, b in zip(per_block, per_row):
+        np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(per_row.rmse_mm[:4], per_row.rmse_mm[4:])  # the two scenarios do differ
+    # a column that is not one value within a block is refused, not silently taken from its first row
+    with pytest.raises(ValueError, match="varies within the block of rows"):
+        run_blocks("pid", cfg, batch, *ids, spec.seed, 8, uniform=uniform)
+
+
 def test_block_flag_overrides_the_spec_and_is_checked(tmp_path, capsys, reference):
     _, ref = reference
     spec = write_spec(tmp_path)

@@ -40,7 +40,7 @@ from . import accuracy, store
 from ..model.metrics import Metrics
 from ..simulate import ENGINE_REVISION, TRAJ_FIELDS, run_blocks
 from .spec import SCHEMA_VERSION, Spec, substeps_text
-from .variations import column_names, plant_samples, rows, setup_from_columns, shared_columns
+from .variations import block_shared_columns, column_names, plant_samples, rows, setup_from_columns, shared_columns
 
 METRIC_COLUMNS = tuple(Metrics._fields)
 ID_COLUMNS = ("variation_id", "sample_id", "scenario_index", "controller", "scenario", "map")
@@ -88,11 +88,12 @@ def compute_chunk(spec: Spec, chunk: Chunk, samples: np.ndarray, shared: set, de
         values the runs used (cast to the run precision), the metrics (numpy, padding
         dropped) and the recorded trajectories ``(rows, points, len(TRAJ_FIELDS))`` or None.
     """
-    cols, used, batch = _chunk_inputs(spec, chunk, samples, shared)
+    cols, used, batch, uniform = _chunk_inputs(spec, chunk, samples, shared)
     n_real = chunk.stop - chunk.start
     res = run_blocks(chunk.controller, spec.sweep_config(chunk.controller), batch,
                      _pad(cols["sample_id"], spec.chunk_size).astype(np.int32),
-                     _pad(cols["scenario_index"], spec.chunk_size).astype(np.int32), spec.seed, spec.block, devices)
+                     _pad(cols["scenario_index"], spec.chunk_size).astype(np.int32), spec.seed, spec.block, devices,
+                     uniform=uniform)
     metrics = {k: v[:n_real] for k, v in res.metrics._asdict().items()}
     if spec.conditioning:
         # the same rows at one substep more: the same compiled program (the count is a runtime
@@ -101,20 +102,28 @@ def compute_chunk(spec: Spec, chunk: Chunk, samples: np.ndarray, shared: set, de
                           ._replace(record_every=0), batch,
                           _pad(cols["sample_id"], spec.chunk_size).astype(np.int32),
                           _pad(cols["scenario_index"], spec.chunk_size).astype(np.int32), spec.seed, spec.block,
-                          devices).metrics
+                          devices, uniform=uniform).metrics
         metrics.update(conditioning_columns(metrics, {k: v[:n_real] for k, v in twin._asdict().items()}))
     traj = None if res.trajectory is None else res.trajectory[:n_real]
     return cols, {k: v[:n_real] for k, v in used.items()}, metrics, traj
 
 
 def _chunk_inputs(spec: Spec, chunk: Chunk, samples: np.ndarray, shared: set):
-    """(cols, used, batch) of a chunk: its columns, the values the runs use, the runs' batch."""
+    """(cols, used, batch, uniform) of a chunk: its columns, the values the runs use, the runs'
+    batch, and which of the batch's columns are one value per block (``run_blocks``' ``uniform``,
+    from :func:`block_shared_columns`)."""
     cols = rows(spec, chunk.start, chunk.stop, samples)
     dtype = np.float64 if spec.precision == "float64" else np.float32
     params = {k: _pad(v, spec.chunk_size) for k, v in cols.items() if k not in ID_COLUMNS}
     used = {k: v.astype(dtype) for k, v in params.items()}
     setup = setup_from_columns({k: v[0] if k in shared else v for k, v in used.items()}, chunk.controller)
-    return cols, used, (setup.gains(chunk.controller), setup.params, setup.scenario, setup.model)
+    per_block = block_shared_columns(spec)
+    flags = setup_from_columns({k: k in per_block for k in used}, chunk.controller)
+
+    def batch_of(s):
+        return (s.gains(chunk.controller), s.params, s.scenario, s.model)
+
+    return cols, used, batch_of(setup), batch_of(flags)
 
 
 @contextlib.contextmanager
@@ -141,11 +150,11 @@ def _compiling_ahead(spec: Spec, chunks, devices):
             run = accuracy.resolved(spec, 1)  # any count: it is a runtime value of the programs
 
             def block_program(ctrl, c):
-                cols, _, batch = _chunk_inputs(run, c, samples, shared)
+                cols, _, batch, uniform = _chunk_inputs(run, c, samples, shared)
                 compile_ahead(ctrl, run.sweep_config(ctrl), batch,
                               _pad(cols["sample_id"], spec.chunk_size).astype(np.int32),
                               _pad(cols["scenario_index"], spec.chunk_size).astype(np.int32), spec.seed,
-                              spec.block, devices)
+                              spec.block, devices, uniform=uniform)
 
             if spec.substeps == "auto":
                 ahead.submit(accuracy.compile_probes_ahead, spec, spec.controllers[1:], None, devices, ahead.stop)

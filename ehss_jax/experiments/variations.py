@@ -55,6 +55,24 @@ def shared_columns(spec: Spec) -> set[str]:
     return {c for c in column_names(spec) if c not in varied and c != RATIO_FIELD}
 
 
+def block_shared_columns(spec: Spec) -> set[str]:
+    """Scenario columns that hold one value on every row of any one block of ``spec.block`` rows.
+
+    A controller's rows run scenario by scenario, ``n_plants`` rows each, and chunks start at
+    multiples of ``chunk_size`` (itself a multiple of ``block``), padded with their own last row.
+    So where ``block`` divides ``n_plants``, no block spans two scenarios, and a scenario field
+    that only the listed scenarios vary (no distribution or grid axis) is one value per block.
+    The sweep passes such a column as a shared runtime scalar per block
+    (``simulate.run_blocks``' ``uniform``): the reference is then computed once per sample, not
+    once per row. That cut a Monte Carlo block's time by 10 to 40 % (benchmarks/RESULTS.md, session 45),
+    with the same bits. Like :func:`shared_columns`, decided from the spec's structure only, so a
+    row runs the same program however the rows are chunked.
+    """
+    if spec.n_plants % spec.block:
+        return set()
+    return {f"scenario.{k}" for k in Scenario._fields} - spec._varied - shared_columns(spec)
+
+
 def plant_samples(spec: Spec) -> np.ndarray:
     """(n_samples, n_dists) values of the distributed parameters (host, once per spec)."""
     u = unit_design(spec.design, spec.n_samples, len(spec.dists), spec.seed)
