@@ -396,10 +396,23 @@ def run_blocks(controller, config, batch, sample_ids, scenario_ids, seed, block,
     concurrently while this loop places the next blocks. The block program is compiled once
     (for the first device) and loaded onto the others (:mod:`ehss_jax._retarget`).
     """
+    return gather(dispatch_blocks(controller, config, batch, sample_ids, scenario_ids, seed, block, devices,
+                                  compiler_options, uniform))
+
+
+def dispatch_blocks(controller, config, batch, sample_ids, scenario_ids, seed, block, devices=None,
+                    compiler_options: tuple = (), uniform=None) -> list:
+    """:func:`run_blocks` up to the dispatch: the blocks' results as device arrays, still being
+    computed. :func:`gather` waits for them. A caller that dispatches the next rows before it
+    gathers these keeps the devices busy while it processes them on the host (the sweep)."""
     devices = jax.local_devices() if devices is None else devices
     static, blocks = _blocks(controller, config, batch, sample_ids, scenario_ids, seed, block, devices,
                              uniform=uniform)
-    outs = [_retarget.executable(_block_program, static, args, dev, compiler_options)(*args) for args, dev in blocks]
+    return [_retarget.executable(_block_program, static, args, dev, compiler_options)(*args) for args, dev in blocks]
+
+
+def gather(outs: list) -> Result:
+    """The rows of :func:`dispatch_blocks`' blocks, in order, as one numpy :class:`Result`."""
     return jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *outs)
 
 

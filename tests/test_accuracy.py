@@ -654,7 +654,7 @@ def test_the_check_compiles_its_programs_at_level_1_and_the_sweep_its_rows_at_xl
             return real(*a, **k)
         return run
 
-    monkeypatch.setattr(sweep_mod, "run_blocks", spy("sweep", sweep_mod.run_blocks))
+    monkeypatch.setattr(sweep_mod, "dispatch_blocks", spy("sweep", sweep_mod.dispatch_blocks))
     monkeypatch.setattr(accuracy, "run_blocks", spy("check", accuracy.run_blocks))
     run_sweep(parse_spec(BOX), tmp_path / "auto", quiet=True)
     assert seen["check"] and set(seen["check"]) == {accuracy.PROBE_COMPILE}

@@ -322,7 +322,7 @@ def test_dataset_of_another_engine_revision_is_refused_before_any_work(tmp_path,
     def no_work(*a, **k):
         raise AssertionError("the refusal must come before the accuracy check and the simulation")
     monkeypatch.setattr(accuracy, "choose_substeps", no_work)
-    monkeypatch.setattr(sweep, "run_blocks", no_work)
+    monkeypatch.setattr(sweep, "dispatch_blocks", no_work)
     assert cli.main(["sweep", str(a), "--out", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert f"engine revision 1, this ehss_jax is revision {ENGINE_REVISION}" in err and "--overwrite" in err
@@ -431,6 +431,34 @@ def test_two_processes_with_jax_distributed_equal_one(tmp_path, reference):
     assert metas == {2}
     assert_same_rows(load(out), ref)
     assert json.loads((out / "_manifest.json").read_text())["complete"]
+
+
+def test_the_next_chunk_is_dispatched_before_this_one_is_gathered(tmp_path, monkeypatch, reference):
+    """The devices compute the next chunk while the host writes this one: every chunk but the
+    first is started before its predecessor is finished, and the rows are unchanged."""
+    from ehss_jax.experiments import sweep as S
+
+    _, ref = reference
+    events = []
+    start, finish = S.start_chunk, S.finish_chunk
+
+    def spy_start(spec, chunk, *a, **k):
+        events.append(("start", chunk.index))
+        return start(spec, chunk, *a, **k)
+
+    def spy_finish(spec, started):
+        events.append(("finish", started.chunk.index))
+        return finish(spec, started)
+
+    monkeypatch.setattr(S, "start_chunk", spy_start)
+    monkeypatch.setattr(S, "finish_chunk", spy_finish)
+    run_sweep(parse_spec(SPEC.format(chunk=8)), tmp_path / "out", quiet=True)
+    n = N_ROWS // 8
+    assert sorted(events) == sorted([("start", i) for i in range(n)] + [("finish", i) for i in range(n)])
+    for i in range(1, n):
+        assert events.index(("start", i)) < events.index(("finish", i - 1))
+    assert [i for e, i in events if e == "finish"] == list(range(n))
+    assert_same_rows(load(tmp_path / "out"), ref)
 
 
 def test_one_compile_per_controller_for_all_chunks_and_devices(tmp_path):

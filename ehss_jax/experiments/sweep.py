@@ -17,6 +17,8 @@ Execution model:
 * Each row's noise key is :func:`ehss_jax.simulate.row_key` of its (seed, sample_id,
   scenario_index): never its chunk, device or process.
 * With ``record_every``, a chunk's trajectories go to ``_trajectories/`` before its part.
+* One chunk runs ahead: the next chunk's blocks are dispatched before this chunk's results
+  are gathered and written (:func:`start_chunk`), so the devices never wait on the host.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ import pyarrow as pa
 from .._version import __version__
 from . import accuracy, store
 from ..model.metrics import Metrics
-from ..simulate import ENGINE_REVISION, TRAJ_FIELDS, run_blocks
+from ..simulate import ENGINE_REVISION, TRAJ_FIELDS, dispatch_blocks, gather
 from .spec import SCHEMA_VERSION, Spec, substeps_text
 from .variations import block_shared_columns, column_names, plant_samples, rows, setup_from_columns, shared_columns
 
@@ -88,24 +90,53 @@ def compute_chunk(spec: Spec, chunk: Chunk, samples: np.ndarray, shared: set, de
         values the runs used (cast to the run precision), the metrics (numpy, padding
         dropped) and the recorded trajectories ``(rows, points, len(TRAJ_FIELDS))`` or None.
     """
+    return finish_chunk(spec, start_chunk(spec, chunk, samples, shared, devices))
+
+
+@dataclass
+class _Started:
+    chunk: Chunk
+    cols: dict
+    used: dict
+    runs: list  # simulate.dispatch_blocks' results, still being computed
+    twin: list | None
+    t_start: float
+
+
+def start_chunk(spec: Spec, chunk: Chunk, samples: np.ndarray, shared: set, devices=None) -> _Started:
+    """:func:`compute_chunk` up to the dispatch of its blocks (:func:`finish_chunk` waits for them).
+
+    The sweep starts the next chunk before it finishes this one, so that the devices compute
+    while the host builds and writes this chunk's part (and the next chunk's inputs): done one
+    after the other, the default sweep left the two cores idle for about 9 of its 77 core-seconds
+    of simulation (benchmarks/RESULTS.md, session 45).
+    """
+    t_start = time.perf_counter()
     cols, used, batch, uniform = _chunk_inputs(spec, chunk, samples, shared)
-    n_real = chunk.stop - chunk.start
-    res = run_blocks(chunk.controller, spec.sweep_config(chunk.controller), batch,
-                     _pad(cols["sample_id"], spec.chunk_size).astype(np.int32),
-                     _pad(cols["scenario_index"], spec.chunk_size).astype(np.int32), spec.seed, spec.block, devices,
-                     uniform=uniform)
-    metrics = {k: v[:n_real] for k, v in res.metrics._asdict().items()}
+    ids = (_pad(cols["sample_id"], spec.chunk_size).astype(np.int32),
+           _pad(cols["scenario_index"], spec.chunk_size).astype(np.int32))
+    runs = dispatch_blocks(chunk.controller, spec.sweep_config(chunk.controller), batch, *ids, spec.seed, spec.block,
+                           devices, uniform=uniform)
+    twin = None
     if spec.conditioning:
         # the same rows at one substep more: the same compiled program (the count is a runtime
         # value), with a persistent perturbation of the dynamics far below the accuracy certified
-        twin = run_blocks(chunk.controller, accuracy.resolved(spec, spec.substeps_for(chunk.controller) + 1).sweep_config()
-                          ._replace(record_every=0), batch,
-                          _pad(cols["sample_id"], spec.chunk_size).astype(np.int32),
-                          _pad(cols["scenario_index"], spec.chunk_size).astype(np.int32), spec.seed, spec.block,
-                          devices, uniform=uniform).metrics
+        twin = dispatch_blocks(chunk.controller, accuracy.resolved(spec, spec.substeps_for(chunk.controller) + 1)
+                               .sweep_config()._replace(record_every=0), batch, *ids, spec.seed, spec.block, devices,
+                               uniform=uniform)
+    return _Started(chunk, cols, used, runs, twin, t_start)
+
+
+def finish_chunk(spec: Spec, started: _Started):
+    """The results of a :func:`start_chunk`: what :func:`compute_chunk` returns."""
+    n_real = started.chunk.stop - started.chunk.start
+    res = gather(started.runs)
+    metrics = {k: v[:n_real] for k, v in res.metrics._asdict().items()}
+    if started.twin is not None:
+        twin = gather(started.twin).metrics
         metrics.update(conditioning_columns(metrics, {k: v[:n_real] for k, v in twin._asdict().items()}))
     traj = None if res.trajectory is None else res.trajectory[:n_real]
-    return cols, {k: v[:n_real] for k, v in used.items()}, metrics, traj
+    return started.cols, {k: v[:n_real] for k, v in started.used.items()}, metrics, traj
 
 
 def _chunk_inputs(spec: Spec, chunk: Chunk, samples: np.ndarray, shared: set):
@@ -212,7 +243,7 @@ def _pad(a: np.ndarray, n: int) -> np.ndarray:
 
 
 class _Interrupt:
-    """SIGINT sets a flag; the sweep finishes the chunk in flight and stops cleanly."""
+    """SIGINT sets a flag; the sweep finishes the chunks in flight and stops cleanly."""
 
     def __init__(self):
         self.hit = False
@@ -223,7 +254,7 @@ class _Interrupt:
             if self.hit:  # a second Ctrl-C: stop now
                 raise KeyboardInterrupt
             self.hit = True
-            print("\ninterrupt: finishing the current chunk, then stopping (Ctrl-C again to abort)",
+            print("\ninterrupt: finishing the chunks in flight, then stopping (Ctrl-C again to abort)",
                   file=sys.stderr)
 
         try:
@@ -298,12 +329,17 @@ def _run_sweep(spec, out_dir, overwrite, quiet, process_id, num_processes, log, 
     t0 = time.perf_counter()
     compile_s, sim_rows, substeps_done, interrupted = {}, 0, 0, False
     with _Interrupt() as intr:
-        for c in todo:
-            tc = time.perf_counter()
-            cols, used, metrics, traj = compute_chunk(spec, c, samples, shared, devices)
+        # one chunk ahead: the next chunk's blocks are dispatched before this one's results are
+        # gathered and written (start_chunk); an interrupt finishes and writes both
+        nxt = start_chunk(spec, todo[0], samples, shared, devices) if todo else None
+        for j, c in enumerate(todo):
+            cur = nxt
+            nxt = start_chunk(spec, todo[j + 1], samples, shared, devices) \
+                if j + 1 < len(todo) and not intr.hit else None
+            cols, used, metrics, traj = finish_chunk(spec, cur)
             n_real = c.stop - c.start
             if c.controller not in compile_s:
-                compile_s[c.controller] = time.perf_counter() - tc  # first chunk: compile + run
+                compile_s[c.controller] = time.perf_counter() - cur.t_start  # first chunk: compile + run
             if traj is not None:  # before the part: a part present means its trajectories are too
                 store.write_trajectories(out_dir, c.index, trajectory_table(cols, traj, spec), tag)
             table = _arrow_table(cols, used, metrics, n_real, meta_common, c, spec.substeps_for(c.controller))
@@ -311,7 +347,7 @@ def _run_sweep(spec, out_dir, overwrite, quiet, process_id, num_processes, log, 
             sim_rows += n_real
             substeps_done += n_real * spec.substeps_for(c.controller)
             bar.update(n_real)
-            if intr.hit:
+            if intr.hit and nxt is None:
                 interrupted = True
                 break
     bar.close()
