@@ -388,9 +388,9 @@ def run_blocks(controller, config, batch, sample_ids, scenario_ids, seed, block,
         uniform: None, or a pytree of bools shaped like ``batch``: a True leaf is a column
             that holds one value within every block, and each block gets that value as a 0-d
             array. A value shared by a block's rows is then computed once per sample rather than
-            once per row (the scenario's reference: up to half of a Monte Carlo block's time). The caller
-            decides it from the rows' structure; a column that is not constant within a block
-            is refused (``ValueError``).
+            once per row (the scenario's reference: up to half of a Monte Carlo block's
+            time). The caller decides it from the rows' structure; a column that is not
+            constant within a block is refused (``ValueError``).
 
     Blocks go round-robin to the devices; dispatch is asynchronous, so the devices compute
     concurrently while this loop places the next blocks. The block program is compiled once

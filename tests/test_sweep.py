@@ -201,7 +201,8 @@ def test_the_listed_scenarios_reach_each_block_as_one_value_with_the_rows_unchan
     assert not any(c.startswith(("plant.", "friction.")) for c in block_shared_columns(spec))
     # a block of 8 rows would straddle the two scenarios (rows 8..15 hold plants 8..11 of each)
     assert block_shared_columns(parse_spec(SPEC.format(chunk=8).replace("block = 2", "block = 8"))) == set()
-    varied = parse_spec(SPEC.format(chunk=8) + '[params.scenario]\nfreq = { dist = "uniform", low = 0.2, high = 0.5 }\n')
+    varied = parse_spec(SPEC.format(chunk=8)
+                        + '[params.scenario]\nfreq = { dist = "uniform", low = 0.2, high = 0.5 }\n')
     assert "scenario.freq" not in block_shared_columns(varied) and "scenario.amp" in block_shared_columns(varied)
 
     samples, shared = plant_samples(spec), shared_columns(spec)

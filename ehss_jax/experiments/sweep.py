@@ -18,7 +18,8 @@ Execution model:
   scenario_index): never its chunk, device or process.
 * With ``record_every``, a chunk's trajectories go to ``_trajectories/`` before its part.
 * One chunk runs ahead: the next chunk's blocks are dispatched before this chunk's results
-  are gathered and written (:func:`start_chunk`), so the devices never wait on the host.
+  are gathered and written (:func:`start_chunk`), so the devices do not wait while the host
+  writes a part.
 """
 
 from __future__ import annotations
@@ -108,8 +109,8 @@ def start_chunk(spec: Spec, chunk: Chunk, samples: np.ndarray, shared: set, devi
 
     The sweep starts the next chunk before it finishes this one, so that the devices compute
     while the host builds and writes this chunk's part (and the next chunk's inputs): done one
-    after the other, the default sweep left the two cores idle for about 9 of its 77 core-seconds
-    of simulation (benchmarks/RESULTS.md, session 45).
+    after the other, the default sweep's simulation left the two cores idle for 6 to 9
+    core-seconds (benchmarks/RESULTS.md, session 45).
     """
     t_start = time.perf_counter()
     cols, used, batch, uniform = _chunk_inputs(spec, chunk, samples, shared)

@@ -64,9 +64,10 @@ def block_shared_columns(spec: Spec) -> set[str]:
     that only the listed scenarios vary (no distribution or grid axis) is one value per block.
     The sweep passes such a column as a shared runtime scalar per block
     (``simulate.run_blocks``' ``uniform``): the reference is then computed once per sample, not
-    once per row. On the Monte Carlo's blocks that cut PID's time by a quarter to a half, w/FC's by
-    a third and BSC's by up to a sixth, with the same bits (benchmarks/RESULTS.md, session 45). Like :func:`shared_columns`, decided from the spec's structure only, so a
-    row runs the same program however the rows are chunked.
+    once per row. On the Monte Carlo's blocks that cut PID's time by a quarter to a half, w/FC's
+    by a third and BSC's by up to a sixth, with the same bits (benchmarks/RESULTS.md, session 45).
+    Like :func:`shared_columns`, decided from the spec's structure only, so a row runs the same
+    program however the rows are chunked.
     """
     if spec.n_plants % spec.block:
         return set()
