@@ -222,6 +222,21 @@ def test_the_listed_scenarios_reach_each_block_as_one_value_with_the_rows_unchan
         run_blocks("pid", cfg, batch, *ids, spec.seed, 8, uniform=uniform)
 
 
+def test_a_block_that_straddles_scenarios_is_noted(capsys):
+    from ehss_jax.experiments.sweep import check_fit
+
+    check_fit(parse_spec(SPEC.format(chunk=8)), 2)  # 12 plants per scenario, blocks of 2
+    assert "does not divide" not in capsys.readouterr().err
+    check_fit(parse_spec(SPEC.format(chunk=8).replace("block = 2", "block = 8")), 2)
+    err = capsys.readouterr().err
+    assert "note: block 8 does not divide the 12 plants of each scenario" in err and "scenario.amp" in err
+    one = SPEC.format(chunk=8).replace('scenarios = ["s30_050", { id = "far", amp = 1.0, freq = 0.5 }]',
+                                       'scenarios = ["s30_050"]')
+    assert one != SPEC.format(chunk=8)
+    check_fit(parse_spec(one.replace("block = 2", "block = 8")), 2)  # one scenario: shared by every row
+    assert "does not divide" not in capsys.readouterr().err
+
+
 def test_block_flag_overrides_the_spec_and_is_checked(tmp_path, capsys, reference):
     _, ref = reference
     spec = write_spec(tmp_path)

@@ -41,6 +41,7 @@ import pyarrow as pa
 from .._version import __version__
 from . import accuracy, store
 from ..model.metrics import Metrics
+from ..model.params import Scenario
 from ..simulate import ENGINE_REVISION, TRAJ_FIELDS, dispatch_blocks, gather
 from .spec import SCHEMA_VERSION, Spec, substeps_text
 from .variations import block_shared_columns, column_names, plant_samples, rows, setup_from_columns, shared_columns
@@ -223,10 +224,12 @@ def check_fit(spec: Spec, n_devices: int) -> None:
     Raises:
         ValueError: naming chunk_size, its estimated footprint and the memory available.
     """
-    # parameter and metric columns, float64, about four live copies (columns, cast, blocks, table)
-    need = spec.chunk_size * (len(column_names(spec)) + len(METRIC_COLUMNS) + 8) * 8 * 4
-    if spec.record_every:  # trajectories: the program's output, the numpy copy and the long table
-        need += spec.chunk_size * (spec.n_steps // spec.record_every) * (len(TRAJ_FIELDS) + 3) * 8 * 3
+    # parameter and metric columns, float64, about four live copies per chunk (columns, cast,
+    # blocks, table), and two chunks in flight (one is dispatched ahead: start_chunk)
+    need = spec.chunk_size * (len(column_names(spec)) + len(METRIC_COLUMNS) + 8) * 8 * 4 * 2
+    if spec.record_every:  # trajectories: the program's output, the numpy copy and the long table,
+        # and the next chunk's output
+        need += spec.chunk_size * (spec.n_steps // spec.record_every) * (len(TRAJ_FIELDS) + 3) * 8 * 4
     try:
         avail = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     except (ValueError, OSError, AttributeError):
@@ -237,6 +240,11 @@ def check_fit(spec: Spec, n_devices: int) -> None:
     if spec.chunk_size < spec.block * n_devices:
         print(f"note: chunk_size {spec.chunk_size} holds fewer blocks than the {n_devices} devices; some stay idle",
               file=sys.stderr)
+    listed = {f"scenario.{k}" for k in Scenario._fields} - spec._varied - shared_columns(spec)
+    if listed and not block_shared_columns(spec):
+        print(f"note: block {spec.block} does not divide the {spec.n_plants} plants of each scenario, so every row "
+              f"carries its scenario ({', '.join(sorted(listed))}); with a plant count that block divides, each block "
+              "gets it as one value (w/FC about 1.5x faster: benchmarks/bench_blocks.py)", file=sys.stderr)
 
 
 def _pad(a: np.ndarray, n: int) -> np.ndarray:
