@@ -241,7 +241,7 @@ def check_fit(spec: Spec, n_devices: int) -> None:
         print(f"note: chunk_size {spec.chunk_size} holds fewer blocks than the {n_devices} devices; some stay idle",
               file=sys.stderr)
     listed = {f"scenario.{k}" for k in Scenario._fields} - spec._varied - shared_columns(spec)
-    if listed and not block_shared_columns(spec):
+    if listed and spec.n_plants >= spec.block and not block_shared_columns(spec):  # (fewer plants: a small sweep)
         print(f"note: block {spec.block} does not divide the {spec.n_plants} plants of each scenario, so every row "
               f"carries its scenario ({', '.join(sorted(listed))}); with a plant count that block divides, each block "
               "gets it as one value (w/FC about 1.5x faster: benchmarks/bench_blocks.py)", file=sys.stderr)
