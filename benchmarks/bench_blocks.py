@@ -47,9 +47,7 @@ def main(argv=None):
     lines = []
     for ctrl in counts:
         c = first[ctrl]
-        cols, _, batch, uniform = S._chunk_inputs(spec, c, samples, shared)
-        ids = (S._pad(cols["sample_id"], spec.chunk_size).astype(np.int32),
-               S._pad(cols["scenario_index"], spec.chunk_size).astype(np.int32))
+        _, _, batch, uniform, ids = S._chunk_inputs(spec, c, samples, shared)
         cfg = spec.sweep_config(ctrl)
         variants = {"per block": uniform, "per row": None}
         out, times = {}, {k: [] for k in variants}

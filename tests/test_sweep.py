@@ -207,9 +207,8 @@ def test_the_listed_scenarios_reach_each_block_as_one_value_with_the_rows_unchan
 
     samples, shared = plant_samples(spec), shared_columns(spec)
     chunk = S.plan_chunks(spec, spec.chunk_size)[1]  # rows 8..15: the second scenario begins at 12
-    cols, _, batch, uniform = S._chunk_inputs(spec, chunk, samples, shared)
+    cols, _, batch, uniform, ids = S._chunk_inputs(spec, chunk, samples, shared)
     assert uniform[2].amp and not uniform[1].plant.m
-    ids = (cols["sample_id"].astype(np.int32), cols["scenario_index"].astype(np.int32))
     assert ids[1].tolist() == [0, 0, 0, 0, 1, 1, 1, 1]
     cfg = spec.sweep_config("pid")
     per_block = run_blocks("pid", cfg, batch, *ids, spec.seed, spec.block, uniform=uniform).metrics

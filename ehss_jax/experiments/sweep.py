@@ -41,10 +41,10 @@ import pyarrow as pa
 from .._version import __version__
 from . import accuracy, store
 from ..model.metrics import Metrics
-from ..model.params import Scenario
 from ..simulate import ENGINE_REVISION, TRAJ_FIELDS, dispatch_blocks, gather
 from .spec import SCHEMA_VERSION, Spec, substeps_text
-from .variations import block_shared_columns, column_names, plant_samples, rows, setup_from_columns, shared_columns
+from .variations import (block_shared_columns, column_names, listed_scenario_columns, plant_samples, rows,
+                         setup_from_columns, shared_columns)
 
 METRIC_COLUMNS = tuple(Metrics._fields)
 ID_COLUMNS = ("variation_id", "sample_id", "scenario_index", "controller", "scenario", "map")
@@ -114,9 +114,7 @@ def start_chunk(spec: Spec, chunk: Chunk, samples: np.ndarray, shared: set, devi
     core-seconds (benchmarks/RESULTS.md, session 45).
     """
     t_start = time.perf_counter()
-    cols, used, batch, uniform = _chunk_inputs(spec, chunk, samples, shared)
-    ids = (_pad(cols["sample_id"], spec.chunk_size).astype(np.int32),
-           _pad(cols["scenario_index"], spec.chunk_size).astype(np.int32))
+    cols, used, batch, uniform, ids = _chunk_inputs(spec, chunk, samples, shared)
     runs = dispatch_blocks(chunk.controller, spec.sweep_config(chunk.controller), batch, *ids, spec.seed, spec.block,
                            devices, uniform=uniform)
     twin = None
@@ -142,9 +140,10 @@ def finish_chunk(spec: Spec, started: _Started):
 
 
 def _chunk_inputs(spec: Spec, chunk: Chunk, samples: np.ndarray, shared: set):
-    """(cols, used, batch, uniform) of a chunk: its columns, the values the runs use, the runs'
-    batch, and which of the batch's columns are one value per block (``run_blocks``' ``uniform``,
-    from :func:`block_shared_columns`)."""
+    """(cols, used, batch, uniform, ids) of a chunk: its columns, the values the runs use, the
+    runs' batch, which of the batch's columns are one value per block (``run_blocks``'
+    ``uniform``, from :func:`block_shared_columns`), and the padded int32 (sample_ids,
+    scenario_ids) that seed each row's noise."""
     cols = rows(spec, chunk.start, chunk.stop, samples)
     dtype = np.float64 if spec.precision == "float64" else np.float32
     params = {k: _pad(v, spec.chunk_size) for k, v in cols.items() if k not in ID_COLUMNS}
@@ -156,7 +155,9 @@ def _chunk_inputs(spec: Spec, chunk: Chunk, samples: np.ndarray, shared: set):
     def batch_of(s):
         return (s.gains(chunk.controller), s.params, s.scenario, s.model)
 
-    return cols, used, batch_of(setup), batch_of(flags)
+    ids = (_pad(cols["sample_id"], spec.chunk_size).astype(np.int32),
+           _pad(cols["scenario_index"], spec.chunk_size).astype(np.int32))
+    return cols, used, batch_of(setup), batch_of(flags), ids
 
 
 @contextlib.contextmanager
@@ -183,11 +184,9 @@ def _compiling_ahead(spec: Spec, chunks, devices):
             run = accuracy.resolved(spec, 1)  # any count: it is a runtime value of the programs
 
             def block_program(ctrl, c):
-                cols, _, batch, uniform = _chunk_inputs(run, c, samples, shared)
-                compile_ahead(ctrl, run.sweep_config(ctrl), batch,
-                              _pad(cols["sample_id"], spec.chunk_size).astype(np.int32),
-                              _pad(cols["scenario_index"], spec.chunk_size).astype(np.int32), spec.seed,
-                              spec.block, devices, uniform=uniform)
+                _, _, batch, uniform, ids = _chunk_inputs(run, c, samples, shared)
+                compile_ahead(ctrl, run.sweep_config(ctrl), batch, *ids, spec.seed, spec.block, devices,
+                              uniform=uniform)
 
             if spec.substeps == "auto":
                 ahead.submit(accuracy.compile_probes_ahead, spec, spec.controllers[1:], None, devices, ahead.stop)
@@ -240,7 +239,7 @@ def check_fit(spec: Spec, n_devices: int) -> None:
     if spec.chunk_size < spec.block * n_devices:
         print(f"note: chunk_size {spec.chunk_size} holds fewer blocks than the {n_devices} devices; some stay idle",
               file=sys.stderr)
-    listed = {f"scenario.{k}" for k in Scenario._fields} - spec._varied - shared_columns(spec)
+    listed = listed_scenario_columns(spec)
     if listed and spec.n_plants >= spec.block and not block_shared_columns(spec):  # (fewer plants: a small sweep)
         print(f"note: block {spec.block} does not divide the {spec.n_plants} plants of each scenario, so every row "
               f"carries its scenario ({', '.join(sorted(listed))}); with a plant count that block divides, each block "

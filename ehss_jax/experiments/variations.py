@@ -71,6 +71,11 @@ def block_shared_columns(spec: Spec) -> set[str]:
     """
     if spec.n_plants % spec.block:
         return set()
+    return listed_scenario_columns(spec)
+
+
+def listed_scenario_columns(spec: Spec) -> set[str]:
+    """Scenario columns that only the listed scenarios vary: one value per (controller, scenario)."""
     return {f"scenario.{k}" for k in Scenario._fields} - spec._varied - shared_columns(spec)
 
 
