@@ -39,8 +39,10 @@ TWO_PI = 2.0 * jnp.pi
 # Bumped whenever the engine's numbers change for the same inputs, so that a dataset's rows never
 # mix two integrators (a resume across revisions is refused: experiments.store.mismatch).
 # 1: through session 32; 2: the plant's RK stages see pressures clipped to [0, Ps] (d161f82),
-# which moves every row whose chambers reach a rail.
-ENGINE_REVISION = 2
+# which moves every row whose chambers reach a rail; 3: the four RK stages as one loop (session
+# 46), the same scheme rounded otherwise, which moves float32 rows by about 1e-5 of their RMSE
+# (chaotic ones by up to a few %).
+ENGINE_REVISION = 3
 
 # The noise each of the loop's four normals drives, and the parameter that scales it
 # (``SimConfig.noiseless`` names channels known to be zero, whose normals are not drawn).

@@ -324,7 +324,7 @@ def test_bristle_update_gradients_are_finite_and_right_away_from_rest():
 
 def _mass_substep(q0, z0, t, h, ext, c):
     """One step of m=1: x' = v, v' = ext(t, x) - Ff(v, z), by the engine's own scheme."""
-    times = (0.0, 0.5 * h, 0.5 * h, h)
+    times = jnp.asarray((0.0, 0.5 * h, 0.5 * h, h))  # i is traced: the scheme loops over its stages
 
     def deriv(q, z, a, i):
         return (q[1], ext(t + times[i], q[0]) - fm.force(q[1], z, a, c))

@@ -109,17 +109,20 @@ def test_configure_cpu_compiles_a_closed_loop_as_one_function():
     """The small-loop option reaches XLA: a closed loop's time loop is hoisted into one call.
 
     XLA ignores a backend option it does not know, so a renamed option would only show as a
-    slower tuning run; the compiled program's text says whether the hoisting happened.
+    slower tuning run; the compiled program's text says whether the hoisting happened. Every
+    loop of the closed loop (time, substeps, RK stages) becomes a call with the option; without
+    it only the stage loop is small enough for XLA's default of 1 KiB.
     """
     code = ("import json, ehss_jax; added = ehss_jax.configure_cpu(); import jax, jax.numpy as jnp\n"
             "from ehss_jax.simulate import simulate\n"
             "s = ehss_jax.paper(); cfg = ehss_jax.SimConfig(duration=0.05, precision='float32')\n"
             "f = jax.jit(lambda g: simulate('pid', g, s.params, s.scenario, jax.random.PRNGKey(0), cfg).metrics.rmse_mm)\n"
             "txt = f.lower(s.gains('pid')).compile().as_text()\n"
-            "print(json.dumps([added, txt.count('xla_cpu_small_call')]))")
-    added, hoisted = _fresh_interpreter(code)
+            "print(json.dumps([added, txt.count('xla_cpu_small_call'), txt.count(' while(')]))")
+    added, hoisted, loops = _fresh_interpreter(code)
     assert any("xla_cpu_small_while_loop_byte_threshold" in a for a in added)
-    assert hoisted >= 1
-    # and without it (XLA's default threshold of 1 KiB), the same loop is not hoisted
+    assert loops == 3 and hoisted == loops
+    # and without it (XLA's default threshold of 1 KiB), the time and substep loops are not hoisted
     plain = code.replace("added = ehss_jax.configure_cpu()", "added = []")
-    assert _fresh_interpreter(plain)[1] == 0
+    _, hoisted, loops = _fresh_interpreter(plain)
+    assert loops == 3 and hoisted == 1

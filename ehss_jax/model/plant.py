@@ -151,6 +151,7 @@ def lugre_rk4(q0, z0, deriv, h, c: fr_mod.LuGre):
         z0: bristle state at the start.
         deriv: ``deriv(q, z, a, i) -> dq/dt`` at RK stage i (0: start, 1 and 2: midpoint,
             3: end) with z the stage's bristle state and a its rate (:func:`friction.bristle`).
+            ``i`` is a traced int32 scalar: the four stages run as one loop.
         h: step [s].
         c: LuGre constants.
 
@@ -160,38 +161,49 @@ def lugre_rk4(q0, z0, deriv, h, c: fr_mod.LuGre):
     Stage i's z is the exact frozen-velocity update from z0 driven by the velocity RK4
     uses for stage i's position increment; the end-of-step z is the RK4-weighted mean of
     the four stage velocities' exact updates over the whole step.
+
+    The stages are a rolled loop whose iteration i takes stage i - 1's derivative as its
+    carried input, adds it into the RK4 sums and steps to stage i's state. Why: XLA's CPU
+    backend emits every output of the substep as its own fusion, and copies a cheap
+    producer into every fusion that consumes it. Written straight, each derivative was
+    computed twice (for the next stage's state and for the RK4 sum) from the stage's
+    roots and divisions: 914 vector operations per substep. A loop-carried value is
+    stored once, so the loop computes each derivative once: 586 per substep. On the Monte
+    Carlo's 2560-row float32 blocks a substep ran 1.3x to 1.5x faster on a 2-core AVX2
+    machine (benchmarks/RESULTS.md, session 46). With every parameter but the mass shared
+    by the rows, the gain is smaller (about 1.1x), and a similar stage loop measured so in
+    session 2, on AVX-512, left the time unchanged. The sums are accumulated in the order the
+    straight form adds them, so the scheme is the same to the rounding: in float64 the
+    Monte Carlo's probe positions agree within 1e-7 um (median 2e-11 um), except on two PID
+    probes that the accuracy check finds ill-conditioned (their own references at 128 and
+    129 substeps differ by 172 and 202 um). The float32 bits are not the same, as for any
+    change of XLA's fusions.
     """
+    dtype = jnp.result_type(*q0, z0)
     half = 0.5 * h
+    step_after = jnp.stack([jnp.asarray(x, dtype) for x in (half, half, h, h)])  # stage i to stage i + 1
+    weight_before = jnp.asarray((0.0, 1.0, 2.0, 2.0), dtype)  # RK4 weight of stage i - 1 (none before 0)
 
-    def ahead(q, k, s):
-        return tuple(qi + s * ki for qi, ki in zip(q0, k))
+    def stage(i, carry):
+        k_prev, e_prev, zss_prev, acc, acc_z = carry
+        w = weight_before[i]
+        # expm1(-2x) = e (e + 2) with e = expm1(-x): the full-step updates of stages 0 and 1 from
+        # their half-step ones, without two more transcendentals
+        e_full = jnp.where((i == 1) | (i == 2), e_prev * (e_prev + 2.0), e_prev)
+        acc = tuple(ai + w * ki for ai, ki in zip(acc, k_prev))
+        acc_z = acc_z + w * e_full * (zss_prev - z0)
+        s_prev = step_after[jnp.maximum(i - 1, 0)]  # at i = 0 k_prev is 0: q is q0, z is z0
+        q = tuple(qi + s_prev * ki for qi, ki in zip(q0, k_prev))
+        a, zss = fr_mod.bristle(q[1], c)
+        k = deriv(q, fr_mod.z_relax(z0, zss_prev, e_prev), a, i)
+        return k, jnp.expm1(-a * step_after[i]), zss, acc, acc_z
 
-    a0, zss0 = fr_mod.bristle(q0[1], c)
-    k1 = deriv(q0, z0, a0, 0)
-    e0 = jnp.expm1(-a0 * half)
-    q2, z2 = ahead(q0, k1, half), fr_mod.z_relax(z0, zss0, e0)
-
-    a2, zss2 = fr_mod.bristle(q2[1], c)
-    k2 = deriv(q2, z2, a2, 1)
-    e2 = jnp.expm1(-a2 * half)
-    q3, z3 = ahead(q0, k2, half), fr_mod.z_relax(z0, zss2, e2)
-
-    a3, zss3 = fr_mod.bristle(q3[1], c)
-    k3 = deriv(q3, z3, a3, 2)
-    e3f = jnp.expm1(-a3 * h)
-    q4, z4 = ahead(q0, k3, h), fr_mod.z_relax(z0, zss3, e3f)
-
-    a4, zss4 = fr_mod.bristle(q4[1], c)
-    k4 = deriv(q4, z4, a4, 3)
-    e4f = jnp.expm1(-a4 * h)
-
+    zero = tuple(jnp.zeros_like(qi, dtype) for qi in q0)
+    zz = jnp.zeros_like(z0, dtype)
+    k4, e4, zss4, acc, acc_z = jax.lax.fori_loop(0, 4, stage, (zero, zz, z0 + zz, zero, zz))
     h6 = h / 6.0
-    q1 = tuple(qi + h6 * (p1 + 2.0 * p2 + 2.0 * p3 + p4) for qi, p1, p2, p3, p4 in zip(q0, k1, k2, k3, k4))
-    # expm1(-2x) = e (e + 2) with e = expm1(-x): the full-step updates of stages 1 and 2 from their
-    # half-step ones, without two more transcendentals
-    e0f = e0 * (e0 + 2.0)
-    e2f = e2 * (e2 + 2.0)
-    dz = -(e0f * (zss0 - z0) + 2.0 * e2f * (zss2 - z0) + 2.0 * e3f * (zss3 - z0) + e4f * (zss4 - z0)) / 6.0
+    q1 = tuple(qi + h6 * (ai + ki) for qi, ai, ki in zip(q0, acc, k4))
+    dz = -(acc_z + e4 * (zss4 - z0)) / 6.0
     return q1, jnp.clip(z0 + dz, -c.zb, c.zb)
 
 
@@ -208,14 +220,16 @@ def _step(s, us, t, d_extra, c: Coefficients):
     # valve (or one so fast that exp(-h/tau_v) underflows) is at the held command for every s > 0:
     # its start value xv0 belongs to the previous command and must not enter the first stage.
     xv_first = jnp.where(c.dec_full > 0, xv0, us)
-    xvs = (xv_first, xv_half, xv_half, xv_full)
-    ds = (load_force(t, c.load) + d_extra, d_half, d_half, load_force(t + h, c.load) + d_extra)
+    d_start, d_end = load_force(t, c.load) + d_extra, load_force(t + h, c.load) + d_extra
 
     def deriv(q, z, a, i):
         y, v, P1, P2 = q
-        if i > 0:  # the start state is inside already (clipped after the last substep)
-            P1, P2 = jnp.clip(P1, 0.0, c.Ps), jnp.clip(P2, 0.0, c.Ps)
-        return _stage(y, v, P1, P2, z, a, xvs[i], ds[i], c)
+        inner = i > 0  # the start state is inside already (clipped after the last substep)
+        P1 = jnp.where(inner, jnp.clip(P1, 0.0, c.Ps), P1)
+        P2 = jnp.where(inner, jnp.clip(P2, 0.0, c.Ps), P2)
+        xv = jnp.where(i == 0, xv_first, jnp.where(i == 3, xv_full, xv_half))
+        d = jnp.where(i == 0, d_start, jnp.where(i == 3, d_end, d_half))
+        return _stage(y, v, P1, P2, z, a, xv, d, c)
 
     (y1, v1, P11, P21), z1 = lugre_rk4((y0, v0, P10, P20), z0, deriv, h, c.lugre)
     return (y1, v1, jnp.clip(P11, 0.0, c.Ps), jnp.clip(P21, 0.0, c.Ps), z1, xv_full)
