@@ -3,17 +3,31 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+DEV_STAMP := $(VENV)/.installed-dev
 
 .PHONY: install test test-slow test-all table sweep sweep-nominal tune robust-gains worst identify sample-log bench bench-tune bench-tune-seeds bench-worst bench-identify report clean
 
-# The venv is rebuilt when pyproject.toml changes (the stamp is older than it).
+# The venv is rebuilt when pyproject.toml changes (the stamp is older than it). The package
+# and its runtime dependencies are all that a sweep needs; the test tools (the dev extra) come
+# with the first make test. pip byte-compiles every installed file one after another, about
+# 15 s of a fresh install here; compileall -j 0 writes the same 6221 .pyc files on every core.
+# From fresh clones, alternating: the venv for make sweep took 28.9 and 25.8 s, against 36.1 and
+# 39.1 s for the old single step, and the first make test adds 10.0 and 10.1 s for the extra
+# (benchmarks/RESULTS.md, session 47). They are written at install time because this machine
+# sets PYTHONDONTWRITEBYTECODE, so no import would ever cache them.
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e '.[dev]'
+	$(BIN)/python -m pip install -q --no-compile -e .
+	$(BIN)/python -m compileall -q -j 0 $(VENV)/lib
 	touch $(STAMP)
 
-install: $(STAMP)
+$(DEV_STAMP): $(STAMP)
+	$(BIN)/python -m pip install -q --no-compile -e '.[dev]'
+	$(BIN)/python -m compileall -q -j 0 $(VENV)/lib
+	touch $(DEV_STAMP)
+
+install: $(DEV_STAMP)
 
 # Two workers (pytest-xdist), one test file each at a time: most of the suite's time is XLA
 # compiling, which is single-threaded, so the two cores compile side by side.
@@ -24,13 +38,13 @@ install: $(STAMP)
 # 404 s in a slower phase an hour and a half later (make test was 391 to 419 s that morning
 # before eight checks moved there), 533 s and 479 s, then 352 s and 371 s, then 341 s and 591 s, from fresh clones on
 # 2026-12-21, 397 s and 388 s on a quiet 2026-12-22, then 256 s, 354 s and 356 s later that day; since session 28 219 s to 265 s from every fresh clone (235 s in session 31, 287 s in session 32 with the accuracy check's deep references); .ci/run runs both, `make test-all` both in one session.
-test: $(STAMP)
+test: $(DEV_STAMP)
 	$(BIN)/python -m pytest -q -n auto --dist loadfile -m "not slow"
 
-test-slow: $(STAMP)
+test-slow: $(DEV_STAMP)
 	$(BIN)/python -m pytest -q -n auto --dist loadfile -m slow
 
-test-all: $(STAMP)
+test-all: $(DEV_STAMP)
 	$(BIN)/python -m pytest -q -n auto --dist loadfile
 
 # The default sweep: sweeps/monte_carlo.toml into results/monte_carlo/ (resumes if interrupted).
