@@ -10,21 +10,23 @@ DEV_STAMP := $(VENV)/.installed-dev
 # The venv is rebuilt when pyproject.toml changes (the stamp is older than it). The package
 # and its runtime dependencies are all that a sweep needs; the test tools (the dev extra) come
 # with the first make test. pip byte-compiles every installed file one after another, about
-# 15 s of a fresh install here; compileall -j 0 writes the same 6221 .pyc files on every core.
-# From fresh clones, alternating: the venv for make sweep took 28.9 and 25.8 s, against 36.1 and
-# 39.1 s for the old single step, and the first make test adds 10.0 and 10.1 s for the extra
-# (benchmarks/RESULTS.md, session 47). They are written at install time because this machine
-# sets PYTHONDONTWRITEBYTECODE, so no import would ever cache them.
+# 15 s of a fresh install here; compileall -j 0 writes them on every core, less the packages'
+# own test suites (pandas/tests and the like, a third of the bytes), which nothing imports.
+# They are written at install time because this machine sets PYTHONDONTWRITEBYTECODE, so no
+# import would ever cache them. From fresh clones, alternating: the venv for make sweep took
+# 28.9 and 25.8 s against 36.1 and 39.1 s for the old single step (the test suites compiled
+# too; leaving them out saves about 3 s more), and the first make test adds 10.0 and 10.1 s
+# for the extra (benchmarks/RESULTS.md, session 47).
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q --no-compile -e .
-	$(BIN)/python -m compileall -q -j 0 $(VENV)/lib
+	$(BIN)/python -m compileall -q -j 0 -x '/tests/' $(VENV)/lib
 	touch $(STAMP)
 
 $(DEV_STAMP): $(STAMP)
 	$(BIN)/python -m pip install -q --no-compile -e '.[dev]'
-	$(BIN)/python -m compileall -q -j 0 $(VENV)/lib
+	$(BIN)/python -m compileall -q -j 0 -x '/tests/' $(VENV)/lib
 	touch $(DEV_STAMP)
 
 install: $(DEV_STAMP)
