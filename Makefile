@@ -7,29 +7,28 @@ DEV_STAMP := $(VENV)/.installed-dev
 
 .PHONY: install test test-slow test-all table sweep sweep-nominal tune robust-gains worst identify sample-log bench bench-tune bench-tune-seeds bench-worst bench-identify report clean
 
-# The venv is rebuilt when pyproject.toml changes (the stamp is older than it). The package
-# and its runtime dependencies are all that a sweep needs; the test tools (the dev extra) come
-# with the first make test. pip byte-compiles every installed file one after another, about
-# 15 s of a fresh install here; compileall -j 0 writes them on every core, less the packages'
-# own test suites (pandas/tests and the like, a third of the bytes), which nothing imports.
-# They are written at install time because this machine sets PYTHONDONTWRITEBYTECODE, so no
-# import would ever cache them. From fresh clones, alternating: the venv for make sweep took
-# 28.9 and 25.8 s against 36.1 and 39.1 s for the old single step (the test suites compiled
-# too; leaving them out saves about 3 s more), and the first make test adds 10.0 and 10.1 s
-# for the extra (benchmarks/RESULTS.md, session 47). The venv's own pip comes from the system's
-# pip in one unbyte-compiled step (2.1 s, against 4.8 s for venv's ensurepip and 2.2 s more to
-# upgrade it); ensurepip is the fallback where the system's pip cannot target another interpreter
-# (--python needs pip 22.3).
+# The venv is rebuilt when pyproject.toml changes (the stamp is older than it). A sweep needs
+# the package and its runtime dependencies only; the test tools (the dev extra) come with the
+# first make test. pip byte-compiles the installed files one at a time, so it is told not to,
+# and compileall writes the .pyc files on every core, less the dependencies' own test suites,
+# which nothing imports. They are written at install time because this machine sets
+# PYTHONDONTWRITEBYTECODE, so no import would cache them. The venv's pip comes from the
+# system's pip (--python needs pip 22.3; ensurepip where that fails), not from venv's slower
+# ensurepip and an upgrade. A fresh venv for make sweep: 16 to 20 s against 36 to 39 s
+# (benchmarks/RESULTS.md, session 47).
+PIP_INSTALL := $(BIN)/python -m pip install -q --no-compile
+COMPILE := $(BIN)/python -m compileall -q -j 0 -x '/tests/' $(VENV)/lib
+
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv --without-pip $(VENV)
 	$(PY) -m pip --python $(BIN)/python install -q --no-compile --upgrade pip || $(BIN)/python -m ensurepip --upgrade
-	$(BIN)/python -m pip install -q --no-compile -e .
-	$(BIN)/python -m compileall -q -j 0 -x '/tests/' $(VENV)/lib
+	$(PIP_INSTALL) -e .
+	$(COMPILE)
 	touch $(STAMP)
 
 $(DEV_STAMP): $(STAMP)
-	$(BIN)/python -m pip install -q --no-compile -e '.[dev]'
-	$(BIN)/python -m compileall -q -j 0 -x '/tests/' $(VENV)/lib
+	$(PIP_INSTALL) -e '.[dev]'
+	$(COMPILE)
 	touch $(DEV_STAMP)
 
 install: $(DEV_STAMP)
