@@ -9,26 +9,25 @@ DEV_STAMP := $(VENV)/.installed-dev
 
 # The venv is rebuilt when pyproject.toml changes (the stamp is older than it). A sweep needs
 # the package and its runtime dependencies only; the test tools (the dev extra) come with the
-# first make test. pip byte-compiles the installed files one at a time, so it is told not to,
-# and compileall writes the .pyc files on every core, less the dependencies' own test suites,
-# which nothing imports. They are written at install time because this machine sets
-# PYTHONDONTWRITEBYTECODE, so no import would cache them. The venv's pip comes from the
-# system's pip (--python needs pip 22.3; ensurepip where that fails), not from venv's slower
-# ensurepip and an upgrade. A fresh venv for make sweep: 16 to 20 s against 36 to 39 s
-# (benchmarks/RESULTS.md, session 47).
+# first make test. pip is told not to byte-compile: it compiles every installed file, one at a
+# time, where a sweep imports fewer than half of them. This machine sets PYTHONDONTWRITEBYTECODE,
+# so no import would cache a .pyc and every process would compile its imports again (6.6 s
+# against 2.9 s to import a sweep's modules); the recipes below unset it, so that each module
+# is compiled once, by the first process that imports it (7.7 s for that first import, against
+# 7.7 s for compileall over the venv and 2.7 s for the import after it: benchmarks/RESULTS.md,
+# session 48). The venv's pip comes from the system's pip (--python needs pip 22.3; ensurepip
+# where that fails), not from venv's slower ensurepip and an upgrade.
+unexport PYTHONDONTWRITEBYTECODE
 PIP_INSTALL := $(BIN)/python -m pip install -q --no-compile
-COMPILE := $(BIN)/python -m compileall -q -j 0 -x '/tests/' $(VENV)/lib
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv --without-pip $(VENV)
 	$(PY) -m pip --python $(BIN)/python install -q --no-compile --upgrade pip || $(BIN)/python -m ensurepip --upgrade
 	$(PIP_INSTALL) -e .
-	$(COMPILE)
 	touch $(STAMP)
 
 $(DEV_STAMP): $(STAMP)
 	$(PIP_INSTALL) -e '.[dev]'
-	$(COMPILE)
 	touch $(DEV_STAMP)
 
 install: $(DEV_STAMP)
